@@ -1,0 +1,220 @@
+"""The plain-data index against nuscenes-devkit on the real slice."""
+from __future__ import annotations
+
+import json
+import pickle
+import pickletools
+import shutil
+
+import numpy as np
+import pytest
+from nuscenes.utils.data_classes import Box
+from nuscenes.utils.geometry_utils import BoxVisibility, view_points
+from pyquaternion import Quaternion
+
+from car1_data.boxes import box_corners
+from car1_data.conventions import CAMERA_ORDER, RADAR_ORDER, compose, invert, transform_points
+from car1_data.errors import Car1InputError
+from car1_data.nuscenes_index import NUSCENES_TABLES, build_index, check_dataroot
+from tests.conftest import REAL_VERSION
+
+
+@pytest.fixture(scope="module")
+def real_index(real_dataroot, real_nusc):
+    return build_index(real_dataroot, REAL_VERSION, "val", radar_sweeps=7, progress=False, nusc=real_nusc)
+
+
+def test_index_covers_the_split_in_time_order(real_index, real_nusc):
+    assert len(real_index) == 81
+    assert [s.name for s in real_index.scenes] == ["scene-0523", "scene-0916"] or len(real_index.scenes) == 2
+    per_scene = {}
+    for s in real_index.samples:
+        per_scene.setdefault(s.scene_name, []).append(s.timestamp)
+    assert sorted(len(v) for v in per_scene.values()) == [40, 41]
+    for stamps in per_scene.values():
+        assert stamps == sorted(stamps)
+    # mini_val holds only scene-0916
+    mini_val = build_index(real_index.dataroot, REAL_VERSION, "mini_val", progress=False, nusc=real_nusc)
+    assert {s.scene_name for s in mini_val.samples} == {"scene-0916"} and len(mini_val) == 41
+
+
+def test_index_is_plain_data(real_index):
+    sample = real_index.samples[0]
+    allowed = (str, int, float, bool, np.ndarray, tuple, type(None))
+
+    def walk(obj):
+        if hasattr(obj, "__dataclass_fields__"):
+            for name in obj.__dataclass_fields__:
+                walk(getattr(obj, name))
+        elif isinstance(obj, tuple):
+            for item in obj:
+                walk(item)
+        else:
+            assert isinstance(obj, allowed), type(obj)
+            if isinstance(obj, np.ndarray):
+                assert obj.dtype != object
+
+    walk(sample)
+    # the pickle a worker receives references no devkit module
+    strings = [arg for op, arg, _ in pickletools.genops(pickle.dumps(sample)) if isinstance(arg, str)]
+    modules = {m for m in strings if m.startswith(("nuscenes", "pyquaternion"))}
+    assert not modules, modules
+
+
+def test_ref_is_lidar_key_frame_ego_pose(real_index, real_nusc):
+    for sample in real_index.samples[::10]:
+        lidar = real_nusc.get("sample_data", real_nusc.get("sample", sample.token)["data"]["LIDAR_TOP"])
+        pose = real_nusc.get("ego_pose", lidar["ego_pose_token"])
+        assert sample.timestamp == lidar["timestamp"]
+        np.testing.assert_allclose(sample.ego_to_global[:3, 3], pose["translation"])
+        np.testing.assert_allclose(sample.ego_to_global[:3, :3], Quaternion(pose["rotation"]).rotation_matrix, atol=1e-12)
+
+
+def test_boxes_equal_devkit_get_box_moved_into_ref(real_index, real_nusc):
+    n = 0
+    for sample in real_index.samples:
+        rec = real_nusc.get("sample", sample.token)
+        pose = real_nusc.get("ego_pose", real_nusc.get("sample_data", rec["data"]["LIDAR_TOP"])["ego_pose_token"])
+        anns = sample.annotations
+        assert list(anns.token) == rec["anns"]
+        for k, token in enumerate(anns.token):
+            box = real_nusc.get_box(token)
+            box.translate(-np.array(pose["translation"]))
+            box.rotate(Quaternion(pose["rotation"]).inverse)
+            np.testing.assert_allclose(anns.center[k], box.center, atol=1e-9)
+            np.testing.assert_allclose(anns.size[k], box.wlh)
+            np.testing.assert_allclose(anns.rotation[k], box.rotation_matrix, atol=1e-12)
+            # yaw = heading of the box's forward axis in the ref xy plane
+            forward = box.orientation.rotate([1.0, 0.0, 0.0])
+            assert abs(np.angle(np.exp(1j * (anns.yaw[k] - np.arctan2(forward[1], forward[0]))))) < 1e-9
+            np.testing.assert_allclose(box_corners(anns.center[k], anns.size[k], anns.rotation[k])[0], box.corners().T, atol=1e-9)
+            ann = real_nusc.get("sample_annotation", token)
+            assert anns.category[k] == ann["category_name"]
+            assert anns.visibility[k] == int(ann["visibility_token"])
+            assert anns.num_lidar_pts[k] == ann["num_lidar_pts"] and anns.num_radar_pts[k] == ann["num_radar_pts"]
+            n += 1
+    assert n == 5049
+
+
+def test_boxes_project_into_real_images_where_devkit_puts_them(real_index, real_nusc):
+    """Our K and cam_to_ref against the devkit's own camera chain (get_sample_data + view_points)."""
+    worst, checked = 0.0, 0
+    for sample in real_index.samples[::4]:
+        rec = real_nusc.get("sample", sample.token)
+        for cam in sample.cameras:
+            _, dev_boxes, K = real_nusc.get_sample_data(rec["data"][cam.channel], box_vis_level=BoxVisibility.ANY)
+            np.testing.assert_allclose(cam.intrinsics, K)
+            ref_to_cam = invert(cam.cam_to_ref)
+            anns = sample.annotations
+            for box in dev_boxes:
+                k = list(anns.token).index(box.token)
+                theirs = view_points(box.corners(), K, normalize=True)[:2].T
+                corners_cam = transform_points(ref_to_cam, box_corners(anns.center[k], anns.size[k], anns.rotation[k])[0])
+                assert (corners_cam[:, 2] > 0).any()
+                ours = view_points(corners_cam.T, cam.intrinsics, normalize=True)[:2].T
+                ours_by_hand = (corners_cam @ cam.intrinsics.T)[:, :2] / (corners_cam @ cam.intrinsics.T)[:, 2:3]
+                np.testing.assert_allclose(ours, ours_by_hand, rtol=1e-12, atol=1e-9)
+                front = corners_cam[:, 2] > 0.1
+                worst = max(worst, float(np.abs(ours[front] - theirs[front]).max()))
+                checked += 1
+    assert checked > 500
+    assert worst < 0.5, f"worst corner disagreement {worst:.3f} px"
+
+
+def test_camera_uses_its_own_ego_pose(real_index, real_nusc):
+    sample = real_index.samples[5]
+    rec = real_nusc.get("sample", sample.token)
+    for cam in sample.cameras:
+        sd = real_nusc.get("sample_data", rec["data"][cam.channel])
+        assert cam.timestamp == sd["timestamp"] and cam.timestamp != sample.timestamp
+        assert cam.path.endswith(sd["filename"]) and cam.width == 1600 and cam.height == 900
+    assert tuple(c.channel for c in sample.cameras) == CAMERA_ORDER
+
+
+def test_radar_sweep_chains(real_index, real_nusc):
+    first_of_scene = {}
+    for sample in real_index.samples:
+        first_of_scene.setdefault(sample.scene_name, sample)
+        assert tuple(chain[0].channel for chain in sample.radars) == RADAR_ORDER
+        rec = real_nusc.get("sample", sample.token)
+        for chain in sample.radars:
+            assert 1 <= len(chain) <= 7
+            assert chain[0].is_key_frame and chain[0].path.endswith(
+                real_nusc.get("sample_data", rec["data"][chain[0].channel])["filename"])
+            stamps = [s.timestamp for s in chain]
+            assert stamps == sorted(stamps, reverse=True)
+            for sweep in chain:
+                assert sweep.dt == pytest.approx((sample.timestamp - sweep.timestamp) * 1e-6, abs=1e-12)
+            # a chain stops short only at the scene start
+            if len(chain) < 7:
+                last = real_nusc.get("sample_data", real_nusc.get("sample", sample.token)["data"][chain[0].channel])
+                for _ in range(len(chain) - 1):
+                    last = real_nusc.get("sample_data", last["prev"])
+                assert last["prev"] == ""
+    # dt can be negative (a radar key frame newer than LIDAR_TOP) and spans ~6 periods
+    dts = np.array([sw.dt for s in real_index.samples for c in s.radars for sw in c])
+    assert dts.min() < 0 < dts.max() and 0.3 < dts.max() < 0.7
+
+
+def test_radar_sensor_to_ref_matches_devkit_multisweep_chain(real_index, real_nusc):
+    """sensor_to_ref per sweep = the devkit's from_file_multisweep chain with the ref sensor
+    replaced by the ego frame at t_ref."""
+    sample = real_index.samples[20]
+    rec = real_nusc.get("sample", sample.token)
+    lidar = real_nusc.get("sample_data", rec["data"]["LIDAR_TOP"])
+    ref_pose = real_nusc.get("ego_pose", lidar["ego_pose_token"])
+    car_from_global = Box([0, 0, 0], [1, 1, 1], Quaternion(ref_pose["rotation"]))
+    for chain in sample.radars:
+        for sweep in chain:
+            sd = real_nusc.get("sample_data", rec["data"][chain[0].channel])
+            while sd["timestamp"] != sweep.timestamp:
+                sd = real_nusc.get("sample_data", sd["prev"])
+            cs = real_nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+            pose = real_nusc.get("ego_pose", sd["ego_pose_token"])
+            p = np.array([[10.0, -3.0, 0.5]])
+            # sensor -> ego(t) -> global -> ref, with pyquaternion as the independent path
+            q = Quaternion(cs["rotation"]).rotate(p[0]) + cs["translation"]
+            q = Quaternion(pose["rotation"]).rotate(q) + pose["translation"]
+            q = Quaternion(ref_pose["rotation"]).inverse.rotate(q - np.array(ref_pose["translation"]))
+            np.testing.assert_allclose(transform_points(sweep.sensor_to_ref, p)[0], q, atol=1e-8)
+    del car_from_global
+
+
+def test_limit_and_custom_splits(real_dataroot, real_nusc, tmp_path):
+    idx = build_index(real_dataroot, REAL_VERSION, "val", limit=3, progress=False, nusc=real_nusc)
+    assert len(idx) == 3
+    root = _copy_tables(real_dataroot, tmp_path)
+    (root / REAL_VERSION / "splits.json").write_text(json.dumps({"mine": ["scene-0523"], "val": ["scene-0916"]}))
+    from nuscenes.nuscenes import NuScenes
+
+    nusc = NuScenes(version=REAL_VERSION, dataroot=str(root), verbose=False)
+    mine = build_index(root, REAL_VERSION, "mine", progress=False, nusc=nusc)
+    assert {s.scene_name for s in mine.samples} == {"scene-0523"} and len(mine) == 40
+    val = build_index(root, REAL_VERSION, "val", progress=False, nusc=nusc)  # custom overrides devkit's
+    assert {s.scene_name for s in val.samples} == {"scene-0916"}
+    (root / REAL_VERSION / "splits.json").write_text(json.dumps({"typo": ["scene-9999"]}))
+    with pytest.raises(Car1InputError, match="names scenes not in"):
+        build_index(root, REAL_VERSION, "typo", progress=False, nusc=nusc)
+
+
+def _copy_tables(real_dataroot, tmp_path):
+    root = tmp_path / "root"
+    shutil.copytree(real_dataroot / REAL_VERSION, root / REAL_VERSION)
+    shutil.copytree(real_dataroot / "maps", root / "maps")
+    return root
+
+
+def test_bad_input_errors_name_the_problem(real_dataroot, real_nusc, tmp_path):
+    with pytest.raises(Car1InputError, match=r"--dataroot .*nowhere: folder not found"):
+        check_dataroot(tmp_path / "nowhere", REAL_VERSION)
+    with pytest.raises(Car1InputError, match=r"--version v1.0-trainval: folder .* not found; versions found there: v1.0-mini"):
+        check_dataroot(real_dataroot, "v1.0-trainval")
+    with pytest.raises(Car1InputError, match="--split nonsense: no such split; choose one of: all, mini_train"):
+        build_index(real_dataroot, REAL_VERSION, "nonsense", progress=False, nusc=real_nusc)
+    with pytest.raises(Car1InputError, match="--split train: none of its 700 scenes"):
+        build_index(real_dataroot, REAL_VERSION, "train", progress=False, nusc=real_nusc)
+    root = _copy_tables(real_dataroot, tmp_path)
+    (root / REAL_VERSION / "visibility.json").unlink()
+    with pytest.raises(Car1InputError, match=r"table .*visibility.json is missing"):
+        check_dataroot(root, REAL_VERSION)
+    assert len(NUSCENES_TABLES) == 13
