@@ -1,0 +1,59 @@
+"""The command line: help for every command, one-line errors with exit code 2."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import REAL_VERSION
+
+
+def run_car1(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "cli", *args], capture_output=True, text=True, timeout=300)
+
+
+def test_help_lists_commands_and_each_has_help():
+    import typer.main
+
+    from cli.main import app
+
+    commands = sorted(typer.main.get_command(app).commands)
+    assert "inspect" in commands
+    out = run_car1("--help")
+    assert out.returncode == 0
+    for command in commands:
+        assert command in out.stdout
+        sub = run_car1(command, "--help")
+        assert sub.returncode == 0, command
+        assert "Usage" in sub.stdout and "--help" in sub.stdout and "default" in sub.stdout, command
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--dataroot", "/definitely/not/here"], "--dataroot /definitely/not/here: folder not found"),
+        (["--version", "v9.9"], "--version v9.9: folder"),
+        (["--split", "bogus"], "--split bogus: no such split"),
+        (["--split", "train"], "--split train: none of its 700 scenes"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(real_dataroot, args, message):
+    base = {"--dataroot": str(real_dataroot), "--version": REAL_VERSION, "--split": "val"}
+    for flag, value in zip(args[::2], args[1::2]):
+        base[flag] = value
+    out = run_car1("inspect", *[x for kv in base.items() for x in kv])
+    assert out.returncode == 2
+    errors = [ln for ln in out.stderr.splitlines() if ln.startswith("car1: error:")]
+    assert len(errors) == 1 and message in errors[0], out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_inspect_reports_the_real_slice(real_dataroot):
+    out = run_car1("inspect", "--dataroot", str(real_dataroot), "--version", REAL_VERSION, "--split", "val", "--json")
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    assert summary["samples"] == 81 and summary["annotations"] == 5049
+    assert summary["missing_camera_images"] == 0 and summary["missing_radar_key_frames"] == 0
+    assert summary["missing_radar_sweeps"] > 0 and summary["first_missing_radar_sweep"].endswith(".pcd")
