@@ -1,0 +1,130 @@
+"""The CaR1 network: camera and radar branches to the 256 BEV grid, adaptive fusion, Attention
+U-Net, heads at the 200 grid.
+
+Batch contract (what the loader of issue 5 produces; B samples, cameras in ``CAMERA_ORDER``)
+------------------------------------------------------------------------------------------
+``images``          float32 (B, 6, 3, H, W), ImageNet-normalised; H and W multiples of 32.
+``intrinsics``      (B, 6, 3, 3) K of each image as stored (before image augmentation).
+``image_transform`` (B, 6, 3, 3) A: stored-image pixel -> network-input pixel (the image
+                    augmentation). The network projects with A @ K; integer pixel coordinates
+                    are pixel centres.
+``cam_to_ego``      (B, 6, 4, 4) camera -> ref after the BEV augmentation (may include its
+                    scale); the network inverts it.
+``radar_points``    (N_total, >=3) float32, columns 0-2 = x, y, z in ref (further columns unused).
+``radar_features``  (N_total, 42) float32 network input features of the points.
+``radar_offsets``   (B,) int64 cumulative end index of each sample's points (Pointcept's
+                    "offset"); a sample may have no points, the whole batch may have none.
+``target_200``, ``valid_200`` (B, 1, 200, 200); ``target_256``, ``valid_256`` (B, 1, 256, 256):
+                    used by :func:`car1_model.losses.car1_loss`, not by the network.
+``token``           list[str], not used by the network.
+
+Camera-only models read only the camera keys, radar-only models only the radar keys.
+
+Output: a dict with
+``logits_200``  (B, 1, 200, 200) vehicle logits at GRID_200, indexed [i, j] (i along x forward);
+``aux_logits``  (B, 1, 256, 256) auxiliary logits at GRID_256 from the fused features (compare
+                with target_256 / valid_256);
+``modality_weights`` (B, 2, 256, 256) fusion weights [camera, radar], only when both ran.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from car1_data.conventions import CAMERA_ORDER, GRID_256
+
+from .config import CaR1Config, config_from_dict, config_to_dict, preset
+from .deformable_attention import DeformableEncoder
+from .fusion import AdaptiveFusion
+from .heads import LogitHead, SegmentationHead
+from .image_backbone import ImageBackbone
+from .radar_bev import RadarBranch
+from .unet import AttentionUNet
+from .view_transform import ViewTransform
+
+
+class CameraBranch(nn.Module):
+    """Six images -> (B, view.out_channels, 256, 256)."""
+
+    def __init__(self, cfg: CaR1Config) -> None:
+        super().__init__()
+        self.backbone = ImageBackbone(cfg.image)
+        self.deformable = DeformableEncoder(cfg.image.fpn_channels, cfg.deformable, levels=len(cfg.image.out_indices))
+        self.view = ViewTransform(cfg.image.fpn_channels, cfg.view, GRID_256)
+
+    def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, image_transform: torch.Tensor, cam_to_ego: torch.Tensor) -> torch.Tensor:
+        b, n_cam, _, h, w = images.shape
+        if n_cam != len(CAMERA_ORDER):
+            raise ValueError(f"expected {len(CAMERA_ORDER)} cameras in CAMERA_ORDER, got {n_cam}")
+        levels = self.deformable(self.backbone(images.flatten(0, 1)))
+        return self.view(levels[0], intrinsics, image_transform, cam_to_ego, (h, w))
+
+
+class CaR1(nn.Module):
+    def __init__(self, cfg: CaR1Config) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.camera = CameraBranch(cfg) if cfg.uses_camera else None
+        self.radar = RadarBranch(cfg.ptv3, cfg.radar_bev, GRID_256) if cfg.uses_radar else None
+        self.fusion = AdaptiveFusion(
+            cfg.view.out_channels if cfg.uses_camera else None,
+            cfg.radar_bev.out_channels if cfg.uses_radar else None,
+            cfg.fusion,
+        )
+        self.aux_head = LogitHead(cfg.fusion.channels, cfg.head.aux_channels)
+        self.decoder = AttentionUNet(cfg.fusion.channels, cfg.unet)
+        self.head = SegmentationHead(cfg.unet.channels[0], cfg.head.channels)
+
+    # The three stages are separate methods so benchmarks and tools can run them apart.
+    def encode_camera(self, batch: dict[str, Any]) -> torch.Tensor:
+        return self.camera(batch["images"], batch["intrinsics"], batch["image_transform"], batch["cam_to_ego"])
+
+    def encode_radar(self, batch: dict[str, Any]) -> torch.Tensor:
+        return self.radar(batch["radar_points"], batch["radar_features"], batch["radar_offsets"])
+
+    def decode(self, camera_bev: torch.Tensor | None, radar_bev: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        fused, weights = self.fusion(camera_bev, radar_bev)
+        out = {"logits_200": self.head(self.decoder(fused)), "aux_logits": self.aux_head(fused)}
+        if weights is not None:
+            out["modality_weights"] = weights
+        return out
+
+    def forward(self, batch: dict[str, Any], modality: str | None = None) -> dict[str, torch.Tensor]:
+        """``modality``: None = every modality this model has; "camera" / "radar" runs a fusion
+        model on that sensor alone (sensor-dropout evaluation)."""
+        use_camera = self.camera is not None and modality in (None, "fusion", "camera")
+        use_radar = self.radar is not None and modality in (None, "fusion", "radar")
+        if modality not in (None, "fusion", "camera", "radar") or not (use_camera or use_radar):
+            raise ValueError(f"modality {modality!r} is not available in a {self.cfg.mode!r} model")
+        camera_bev = self.encode_camera(batch) if use_camera else None
+        radar_bev = self.encode_radar(batch) if use_radar else None
+        return self.decode(camera_bev, radar_bev)
+
+
+def build_car1(name_or_config: str | CaR1Config = "full", **overrides: Any) -> CaR1:
+    """CaR1 from a preset name (with optional nested overrides) or a config."""
+    cfg = preset(name_or_config, **overrides) if isinstance(name_or_config, str) else name_or_config
+    return CaR1(cfg)
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def save_checkpoint(model: CaR1, path: str | Path, **extra: Any) -> None:
+    """Model weights plus the config that rebuilds them."""
+    torch.save({"config": config_to_dict(model.cfg), "model": model.state_dict(), **extra}, str(path))
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[CaR1, dict[str, Any]]:
+    """Rebuild the model from a :func:`save_checkpoint` file (image weights come from the file,
+    so the backbone is built without downloading anything)."""
+    data = torch.load(str(path), map_location=map_location, weights_only=False)
+    cfg = config_from_dict(data["config"])
+    cfg = config_from_dict({**config_to_dict(cfg), "image": {**config_to_dict(cfg)["image"], "weights": "none"}})
+    model = CaR1(cfg)
+    model.load_state_dict(data["model"])
+    return model, data

@@ -1,0 +1,201 @@
+"""One typed configuration for the whole CaR1 network, and its presets as data.
+
+Every size of the network is a field here; blocks read only their own sub-config. The presets
+``full`` (the paper's sizes) and ``tiny`` (the same blocks, small sizes, for tests and the CPU
+demo) are plain dictionaries turned into configs by :func:`preset`, so a preset can be written
+into a checkpoint (``asdict``) and rebuilt from it (:func:`config_from_dict`).
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from typing import Any, Literal
+
+Mode = Literal["fusion", "camera", "radar"]
+MODES: tuple[str, ...] = ("fusion", "camera", "radar")
+
+
+@dataclass(frozen=True)
+class ImageBackboneConfig:
+    """timm EfficientViT backbone (features at strides 8/16/32) plus an FPN to ``fpn_channels``."""
+
+    name: str = "efficientvit_l2"
+    out_indices: tuple[int, ...] = (1, 2, 3)
+    # "none" (random init), "timm" (timm's pretrained download; needs network) or a path to a
+    # local checkpoint file of the plain timm model.
+    weights: str = "none"
+    fpn_channels: int = 256
+
+
+@dataclass(frozen=True)
+class DeformableConfig:
+    """Multi-scale deformable self-attention across the FPN levels (Deformable-DETR encoder)."""
+
+    layers: int = 2
+    heads: int = 8
+    points: int = 4
+    ffn_channels: int = 1024
+    dropout: float = 0.0
+
+
+@dataclass(frozen=True)
+class ViewTransformConfig:
+    """Voxel-centre projection lifting (not LSS): Z bins over the 256 BEV grid."""
+
+    z_bins: int = 8
+    z_range: tuple[float, float] = (-3.0, 5.0)
+    depth_range: tuple[float, float] = (1.0, 60.0)
+    # Channels of the stride-8 features after the reduction that precedes lifting; the lifted
+    # volume has lift_channels * z_bins channels once Z is folded into channels.
+    lift_channels: int = 64
+    out_channels: int = 256
+
+
+@dataclass(frozen=True)
+class PTv3Config:
+    """Point Transformer V3 (pure PyTorch). Defaults are PTv3's "small" configuration."""
+
+    in_channels: int = 42
+    grid_size: float = 0.4  # metres per voxel edge (= GRID_256 cell: voxel xy index = BEV cell)
+    z_min: float = -5.0  # lower edge of the voxel grid in z (xy edges come from GRID_256)
+    orders: tuple[str, ...] = ("z", "z-trans", "hilbert", "hilbert-trans")
+    shuffle_orders: bool = True
+    stem_kernel: int = 5
+    cpe_kernel: int = 3
+    enc_depths: tuple[int, ...] = (1, 1, 1, 1, 1)
+    enc_channels: tuple[int, ...] = (32, 64, 128, 128, 256)
+    enc_heads: tuple[int, ...] = (1, 2, 4, 8, 16)
+    enc_patch_size: tuple[int, ...] = (64, 64, 64, 64, 64)
+    dec_depths: tuple[int, ...] = (1, 1, 1, 1)
+    dec_channels: tuple[int, ...] = (128, 64, 64, 64)
+    dec_heads: tuple[int, ...] = (4, 4, 4, 8)
+    dec_patch_size: tuple[int, ...] = (64, 64, 64, 64)
+    mlp_ratio: float = 4.0
+    drop_path: float = 0.3
+
+    @property
+    def out_channels(self) -> int:
+        return self.dec_channels[0]
+
+
+@dataclass(frozen=True)
+class RadarBevConfig:
+    """Scatter of point features into the 256 grid, then the pyramid aggregation network."""
+
+    pyramid_channels: tuple[int, ...] = (128, 192, 256)  # at 256, 128, 64 cells
+    neck_channels: int = 128  # width of the top-down / bottom-up paths
+    kernel_size: int = 7
+    out_channels: int = 256
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    channels: int = 256
+    weight_hidden: int = 64
+    se_reduction: int = 16
+
+
+@dataclass(frozen=True)
+class UNetConfig:
+    channels: tuple[int, ...] = (384, 512, 768)  # at 256, 128, 64 cells
+
+
+@dataclass(frozen=True)
+class HeadConfig:
+    channels: int = 128
+    aux_channels: int = 64
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    aux_weight: float = 0.4
+    dice_weight: float = 1.0
+
+
+@dataclass(frozen=True)
+class CaR1Config:
+    mode: str = "fusion"
+    image: ImageBackboneConfig = field(default_factory=ImageBackboneConfig)
+    deformable: DeformableConfig = field(default_factory=DeformableConfig)
+    view: ViewTransformConfig = field(default_factory=ViewTransformConfig)
+    ptv3: PTv3Config = field(default_factory=PTv3Config)
+    radar_bev: RadarBevConfig = field(default_factory=RadarBevConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    unet: UNetConfig = field(default_factory=UNetConfig)
+    head: HeadConfig = field(default_factory=HeadConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"unknown mode {self.mode!r}; choose one of {', '.join(MODES)}")
+
+    @property
+    def uses_camera(self) -> bool:
+        return self.mode in ("fusion", "camera")
+
+    @property
+    def uses_radar(self) -> bool:
+        return self.mode in ("fusion", "radar")
+
+
+# --------------------------------------------------------------------------- presets (data)
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # The paper's sizes: the dataclass defaults.
+    "full": {},
+    # Same blocks, small sizes: EfficientViT-B0 (the smallest member of the same timm family)
+    # instead of L2, narrow channels everywhere, one deformable layer.
+    "tiny": {
+        "image": {"name": "efficientvit_b0", "fpn_channels": 32},
+        "deformable": {"layers": 1, "heads": 2, "points": 2, "ffn_channels": 64},
+        "view": {"z_bins": 4, "lift_channels": 8, "out_channels": 32},
+        "ptv3": {
+            "enc_channels": (8, 16, 16, 32, 32),
+            "enc_heads": (1, 1, 2, 2, 4),
+            "enc_patch_size": (16, 16, 16, 16, 16),
+            "dec_channels": (16, 16, 16, 16),
+            "dec_heads": (1, 1, 2, 2),
+            "dec_patch_size": (16, 16, 16, 16),
+            "drop_path": 0.0,
+        },
+        "radar_bev": {"pyramid_channels": (16, 24, 32), "neck_channels": 16, "kernel_size": 7, "out_channels": 32},
+        "fusion": {"channels": 32, "weight_hidden": 16, "se_reduction": 4},
+        "unet": {"channels": (32, 48, 64)},
+        "head": {"channels": 16, "aux_channels": 16},
+    },
+}
+
+
+def _merge(base: Any, overrides: dict[str, Any]) -> Any:
+    """A copy of dataclass ``base`` with nested ``overrides`` applied (unknown keys raise)."""
+    known = {f.name: f for f in fields(base)}
+    values = {}
+    for key, value in overrides.items():
+        if key not in known:
+            raise ValueError(f"unknown config field {key!r} for {type(base).__name__}")
+        current = getattr(base, key)
+        if is_dataclass(current) and isinstance(value, dict):
+            values[key] = _merge(current, value)
+        elif isinstance(current, tuple) and isinstance(value, list):
+            values[key] = tuple(value)  # JSON round trips give lists
+        else:
+            values[key] = value
+    return type(base)(**{**{k: getattr(base, k) for k in known}, **values})
+
+
+def preset(name: str, **overrides: Any) -> CaR1Config:
+    """The config of preset ``name`` ("full" or "tiny"), with optional nested overrides,
+    e.g. ``preset("tiny", mode="camera", image={"weights": "ckpt.pth"})``."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    cfg = _merge(CaR1Config(), copy.deepcopy(PRESETS[name]))
+    return _merge(cfg, overrides) if overrides else cfg
+
+
+def config_from_dict(data: dict[str, Any]) -> CaR1Config:
+    """Inverse of ``dataclasses.asdict(config)`` (e.g. from a checkpoint)."""
+    return _merge(CaR1Config(), data)
+
+
+def config_to_dict(config: CaR1Config) -> dict[str, Any]:
+    return asdict(config)

@@ -1,0 +1,47 @@
+"""Segmentation heads.
+
+The main head reads the decoder's 256-grid map (0.4 m cells) at the cell centres of the 200 grid
+(0.5 m), exactly where the labels put them: the sampling coordinates come from
+``GRID_256.metric_to_normalized(*GRID_200.cell_centers())``, bilinear, align_corners=False.
+A double conv block (3x3 conv-BN-ReLU, 1x1 conv) then gives one logit per cell. The auxiliary head
+is the same double conv on the fused features, at the 256 grid (no resampling).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from car1_data.conventions import GRID_200, GRID_256, BevGrid
+
+from .geometry import resample_grid
+from .layers import ConvBnAct
+
+
+class LogitHead(nn.Sequential):
+    def __init__(self, in_channels: int, channels: int) -> None:
+        super().__init__(ConvBnAct(in_channels, channels, 3), nn.Conv2d(channels, 1, 1))
+
+
+class GridResample(nn.Module):
+    """Bilinear resampling of a map on ``source`` to the cell centres of ``target``."""
+
+    def __init__(self, source: BevGrid = GRID_256, target: BevGrid = GRID_200) -> None:
+        super().__init__()
+        self.register_buffer("grid", resample_grid(source, target), persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        grid = self.grid.to(x.dtype).expand(x.shape[0], -1, -1, -1)
+        return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+
+
+class SegmentationHead(nn.Module):
+    """(B, C, 256, 256) -> (B, 1, 200, 200) logits."""
+
+    def __init__(self, in_channels: int, channels: int) -> None:
+        super().__init__()
+        self.resample = GridResample(GRID_256, GRID_200)
+        self.logits = LogitHead(in_channels, channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.logits(self.resample(x))

@@ -1,0 +1,75 @@
+"""Image branch, part 1: a timm EfficientViT backbone (strides 8/16/32) and an FPN to C channels."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import timm
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from car1_data.errors import Car1InputError
+
+from .config import ImageBackboneConfig
+
+EXPECTED_STRIDES = (8, 16, 32)
+
+
+def create_backbone(cfg: ImageBackboneConfig) -> nn.Module:
+    """timm ``features_only`` model with ``cfg.weights``: "none", "timm" or a checkpoint path.
+
+    A local checkpoint is a state dict of the plain timm model (as ``timm.create_model(name)``
+    saves it, classifier included or not); timm maps it onto the feature model.
+    """
+    kwargs = dict(features_only=True, out_indices=tuple(cfg.out_indices))
+    weights = cfg.weights
+    if weights in ("none", "", None):
+        model = timm.create_model(cfg.name, pretrained=False, **kwargs)
+    elif weights == "timm":
+        try:
+            model = timm.create_model(cfg.name, pretrained=True, **kwargs)
+        except Exception as err:  # huggingface_hub raises several types for "no network"
+            raise Car1InputError(
+                f"could not download timm's pretrained weights for {cfg.name!r} ({type(err).__name__}); "
+                "this machine looks offline. Use image weights 'none' or a local checkpoint file."
+            ) from err
+    else:
+        path = Path(weights)
+        if not path.is_file():
+            raise Car1InputError(f"image backbone checkpoint {str(path)!r} not found (or use 'none' / 'timm')")
+        model = timm.create_model(cfg.name, pretrained=True, pretrained_cfg_overlay=dict(file=str(path)), **kwargs)
+    strides = tuple(model.feature_info.reduction())
+    if strides != EXPECTED_STRIDES:
+        raise ValueError(f"{cfg.name} out_indices {cfg.out_indices} give strides {strides}, need {EXPECTED_STRIDES}")
+    return model
+
+
+class FPN(nn.Module):
+    """Feature pyramid: 1x1 laterals to C, top-down nearest upsampling + add, 3x3 smoothing."""
+
+    def __init__(self, in_channels: list[int], channels: int) -> None:
+        super().__init__()
+        self.lateral = nn.ModuleList(nn.Conv2d(c, channels, 1) for c in in_channels)
+        self.smooth = nn.ModuleList(nn.Conv2d(channels, channels, 3, padding=1) for _ in in_channels)
+
+    def forward(self, features: list[torch.Tensor]) -> list[torch.Tensor]:
+        laterals = [conv(f) for conv, f in zip(self.lateral, features)]
+        for level in range(len(laterals) - 2, -1, -1):  # coarse to fine
+            up = F.interpolate(laterals[level + 1], size=laterals[level].shape[-2:], mode="nearest")
+            laterals[level] = laterals[level] + up
+        return [conv(x) for conv, x in zip(self.smooth, laterals)]
+
+
+class ImageBackbone(nn.Module):
+    """(N, 3, H, W) ImageNet-normalised images -> three (N, C, H/s, W/s) maps, s = 8, 16, 32."""
+
+    def __init__(self, cfg: ImageBackboneConfig) -> None:
+        super().__init__()
+        self.backbone = create_backbone(cfg)
+        self.fpn = FPN(list(self.backbone.feature_info.channels()), cfg.fpn_channels)
+
+    def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
+        h, w = images.shape[-2:]
+        if h % 32 or w % 32:
+            raise ValueError(f"image size {h}x{w} must be a multiple of 32 (stride-8 features must tile the image)")
+        return self.fpn(self.backbone(images))

@@ -1,0 +1,39 @@
+"""Small building blocks shared by the BEV blocks (radar pyramid, fusion, U-Net, heads)."""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class ConvBnAct(nn.Sequential):
+    """Conv2d (no bias: BatchNorm follows) + BatchNorm2d + ReLU, 'same' padding."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1) -> None:
+        super().__init__(
+            nn.Conv2d(in_channels, out_channels, kernel_size, stride=stride, padding=kernel_size // 2, bias=False),
+            nn.BatchNorm2d(out_channels),
+            nn.ReLU(inplace=True),
+        )
+
+
+class DoubleConv(nn.Sequential):
+    """Two 3x3 ConvBnAct: the U-Net / fusion workhorse."""
+
+    def __init__(self, in_channels: int, out_channels: int, mid_channels: int | None = None) -> None:
+        mid = out_channels if mid_channels is None else mid_channels
+        super().__init__(ConvBnAct(in_channels, mid), ConvBnAct(mid, out_channels))
+
+
+class SqueezeExcitation(nn.Module):
+    """Channel re-weighting from globally pooled features (Hu et al.)."""
+
+    def __init__(self, channels: int, reduction: int) -> None:
+        super().__init__()
+        hidden = max(channels // reduction, 4)
+        self.reduce = nn.Conv2d(channels, hidden, 1)
+        self.expand = nn.Conv2d(hidden, channels, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        scale = x.mean(dim=(2, 3), keepdim=True)
+        scale = torch.sigmoid(self.expand(torch.relu(self.reduce(scale))))
+        return x * scale

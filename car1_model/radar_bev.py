@@ -1,0 +1,98 @@
+"""Radar branch, part 2: PTv3 point features into the 256 BEV grid, then pyramid aggregation.
+
+Every radar point carries the PTv3 feature of its voxel; the features of the points in a BEV cell
+are summed (so a cell's magnitude also says how many returns it holds). Points outside the grid
+inform PTv3's context but are not scattered. The pyramid aggregation network is a three-level
+conv pyramid (large kernels, since radar returns are sparse) with a top-down path (coarse context
+to fine cells) and a bottom-up path (fine detail back to coarse levels, as in PANet), whose levels
+are upsampled, concatenated and mixed to ``out_channels`` at the 256 grid.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from car1_data.conventions import GRID_256, BevGrid
+
+from .config import PTv3Config, RadarBevConfig
+from .geometry import bev_cell_index
+from .layers import ConvBnAct
+from .ptv3 import PointTransformerV3, grid_sample_points, offsets_to_batch
+
+
+def scatter_to_bev(
+    point_feat: torch.Tensor, xy: torch.Tensor, batch: torch.Tensor, num_samples: int, grid: BevGrid
+) -> torch.Tensor:
+    """Sum (N, C) point features into (B, C, size, size) by the cell that contains each point."""
+    s = grid.size
+    i, j, inside = bev_cell_index(grid, xy)
+    flat = (batch * s + i) * s + j
+    # The buffer takes the features' dtype, so this is correct under autocast too.
+    bev = point_feat.new_zeros((num_samples * s * s, point_feat.shape[1]))
+    bev = bev.index_add(0, flat[inside], point_feat[inside])
+    return bev.view(num_samples, s, s, -1).permute(0, 3, 1, 2).contiguous()
+
+
+class PyramidAggregation(nn.Module):
+    """(B, C_in, S, S) -> (B, out_channels, S, S) through levels at S, S/2, S/4."""
+
+    def __init__(self, in_channels: int, cfg: RadarBevConfig) -> None:
+        super().__init__()
+        ch, neck, k = cfg.pyramid_channels, cfg.neck_channels, cfg.kernel_size
+        self.levels = nn.ModuleList()
+        previous = in_channels
+        for level, c in enumerate(ch):
+            stride = 1 if level == 0 else 2
+            self.levels.append(nn.Sequential(ConvBnAct(previous, c, 3, stride), ConvBnAct(c, c, k)))
+            previous = c
+        self.lateral = nn.ModuleList(nn.Conv2d(c, neck, 1) for c in ch)
+        self.top_down = nn.ModuleList(ConvBnAct(neck, neck, 3) for _ in ch)
+        self.down = nn.ModuleList(ConvBnAct(neck, neck, 3, 2) for _ in ch[1:])
+        self.bottom_up = nn.ModuleList(ConvBnAct(neck, neck, 3) for _ in ch[1:])
+        self.out = ConvBnAct(neck * len(ch), cfg.out_channels, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        feats = []
+        for level in self.levels:
+            x = level(x)
+            feats.append(x)
+        td = [lat(f) for lat, f in zip(self.lateral, feats)]
+        for level in range(len(td) - 2, -1, -1):
+            td[level] = td[level] + F.interpolate(td[level + 1], size=td[level].shape[-2:], mode="bilinear", align_corners=False)
+        td = [conv(t) for conv, t in zip(self.top_down, td)]
+        bu = [td[0]]
+        for level in range(1, len(td)):
+            bu.append(self.bottom_up[level - 1](td[level] + self.down[level - 1](bu[-1])))
+        size = bu[0].shape[-2:]
+        up = [bu[0]] + [F.interpolate(b, size=size, mode="bilinear", align_corners=False) for b in bu[1:]]
+        return self.out(torch.cat(up, 1))
+
+
+class RadarBranch(nn.Module):
+    """Concatenated radar points (Pointcept offsets) -> (B, out_channels, 256, 256)."""
+
+    def __init__(self, ptv3_cfg: PTv3Config, bev_cfg: RadarBevConfig, grid: BevGrid = GRID_256) -> None:
+        super().__init__()
+        self.grid = grid
+        self.ptv3_cfg = ptv3_cfg
+        self.ptv3 = PointTransformerV3(ptv3_cfg)
+        self.pyramid = PyramidAggregation(ptv3_cfg.out_channels, bev_cfg)
+
+    def point_bev(self, points: torch.Tensor, features: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+        """The scattered (B, C_ptv3, S, S) map before the pyramid."""
+        num_samples = offsets.shape[0]
+        batch = offsets_to_batch(offsets.long())
+        if points.shape[0] != batch.shape[0]:
+            raise ValueError(f"radar_offsets end at {batch.shape[0]} but there are {points.shape[0]} radar points")
+        c = self.ptv3_cfg.out_channels
+        if points.shape[0] == 0:
+            s = self.grid.size
+            return features.new_zeros((num_samples, c, s, s))
+        origin = (self.grid.x0, self.grid.y0, self.ptv3_cfg.z_min)
+        voxels = grid_sample_points(points[:, :3], features, batch, self.ptv3_cfg.grid_size, origin)
+        voxel_feat = self.ptv3(voxels.feat, voxels.coords, voxels.batch, num_samples)
+        return scatter_to_bev(voxel_feat[voxels.point_to_voxel], points[:, :2], batch, num_samples, self.grid)
+
+    def forward(self, points: torch.Tensor, features: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+        return self.pyramid(self.point_bev(points, features, offsets))
