@@ -245,3 +245,80 @@ def yaw_of_rotation(R: np.ndarray) -> np.ndarray:
 
 def microseconds_to_seconds(t_us: int | np.ndarray) -> float | np.ndarray:
     return np.asarray(t_us, dtype=np.float64) * 1e-6
+
+
+def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z), nuScenes order, w >= 0, of a 3x3 rotation matrix.
+
+    The inverse of ``quaternion_to_rotation`` (Shepperd's method, stable for every angle).
+    """
+    R = np.asarray(R, dtype=np.float64)
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0.0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        q = np.array([(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s])
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        q = np.array([(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s])
+    else:
+        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        q = np.array([(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s])
+    q = q / np.linalg.norm(q)
+    return -q if q[0] < 0 else q
+
+
+def rotation_from_euler(yaw: float, pitch: float = 0.0, roll: float = 0.0) -> np.ndarray:
+    """3x3 rotation Rz(yaw) @ Ry(pitch) @ Rx(roll), radians (z up, the ego/global convention)."""
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cr, sr = np.cos(roll), np.sin(roll)
+    Rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    Ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    Rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    return Rz @ Ry @ Rx
+
+
+# --------------------------------------------------------------------------- radar columns
+
+# Columns of an accumulated radar point, as stored in ``radar/points`` (all float32).
+# Positions and velocities are in ref; dt = t_ref - t_sweep (s); sensor = index in
+# RADAR_ORDER; sweep = 0 for the key frame, 1 for the sweep before it, ...
+RADAR_POINT_COLUMNS: tuple[str, ...] = (
+    "x", "y", "z", "rcs", "vx_comp", "vy_comp", "vx", "vy", "dt",
+    "dyn_prop", "ambig_state", "invalid_state", "pdh0", "is_quality_valid",
+    "x_rms", "y_rms", "vx_rms", "vy_rms", "sensor", "sweep",
+)
+# Value ranges of the ARS408 state fields (one-hot sizes) and pdh0's thermometer length.
+RADAR_DYN_PROP_STATES = 8
+RADAR_AMBIG_STATES = 5
+RADAR_INVALID_STATES = 18
+RADAR_PDH0_LEVELS = 7  # pdh0 in 0..7 -> 7 thermometer bits (bit k = pdh0 > k)
+
+# The network's radar feature vector (CaR1): xyz are coordinates only, not features.
+RADAR_FEATURE_NAMES: tuple[str, ...] = (
+    ("rcs", "vx_comp", "vy_comp", "dt")
+    + tuple(f"dyn_prop={k}" for k in range(RADAR_DYN_PROP_STATES))
+    + tuple(f"ambig_state={k}" for k in range(RADAR_AMBIG_STATES))
+    + tuple(f"invalid_state={k}" for k in range(RADAR_INVALID_STATES))
+    + tuple(f"pdh0>{k}" for k in range(RADAR_PDH0_LEVELS))
+)
+assert len(RADAR_FEATURE_NAMES) == 42
+# Feature columns that are velocity vectors in ref (x, y): augmentations rotate them with positions.
+RADAR_FEATURE_VELOCITY_PAIRS: tuple[tuple[int, int], ...] = ((1, 2),)
+RADAR_POINT_VELOCITY_PAIRS: tuple[tuple[int, int], ...] = ((4, 5), (6, 7))
+
+
+def radar_capacity(sweeps: int) -> int:
+    """Rows reserved per sample: 5 radars x sweeps x the sensor's 125-cluster limit."""
+    return len(RADAR_ORDER) * sweeps * RADAR_MAX_POINTS_PER_SWEEP
+
+
+def is_night(description: str) -> bool:
+    return "night" in description.lower()
+
+
+def is_rain(description: str) -> bool:
+    return "rain" in description.lower()

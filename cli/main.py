@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from cli.app import app
 from cli import inspect_cmd  # noqa: E402,F401
+from cli import prepare_cmd  # noqa: E402,F401
 
 
 def main() -> None:

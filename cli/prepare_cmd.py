@@ -1,0 +1,46 @@
+"""``car1 prepare``: nuScenes dataroot -> one sharded zarr store per split."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import typer
+
+from car1_data.prepare import PrepareOptions, prepare
+from cli.app import app
+from cli.common import input_errors_exit_2
+
+
+@app.command("prepare")
+@input_errors_exit_2
+def prepare_command(
+    dataroot: Path = typer.Option(..., "--dataroot", help="nuScenes dataroot (holds the version folder, samples/, sweeps/)."),
+    version: str = typer.Option("v1.0-trainval", "--version", help="Version folder, e.g. v1.0-trainval, v1.0-mini."),
+    split: str = typer.Option("train,val", "--split", help="Split(s), comma-separated: train, val, mini_val, all, or a name from <version>/splits.json. One store each."),
+    out: Path = typer.Option(..., "--out", help="Output folder; writes OUT/<split>.zarr."),
+    radar_sweeps: int = typer.Option(7, "--radar-sweeps", help="Sweeps accumulated per radar (key frame and older ones)."),
+    radar_min_distance: float = typer.Option(1.0, "--radar-min-distance", help="Drop returns with |x| and |y| below this (m, sensor frame), the devkit's square rule."),
+    object_motion_compensation: bool = typer.Option(True, "--object-motion-compensation/--no-object-motion-compensation", help="Move each return to t_ref: x, y += v_comp * dt."),
+    image_scale: float = typer.Option(0.625, "--image-scale", help="Stored image size relative to 1600x900 (0.625 = 1000x562, the top of CaR1's zoom range)."),
+    jpeg_quality: int = typer.Option(95, "--jpeg-quality", help="JPEG quality of stored images."),
+    samples_per_shard: int = typer.Option(32, "--samples-per-shard", help="Samples per shard file (one worker writes a whole shard)."),
+    workers: int = typer.Option(os.cpu_count() or 1, "--workers", help="Worker processes (default: cores)."),
+    on_error: str = typer.Option("fail", "--on-error", help="fail: stop at a bad file (store stays resumable); skip: leave the sample out and list it."),
+    missing_sweeps: str = typer.Option("fail", "--missing-sweeps", help="fail: stop at a missing radar sweep file; skip: use the sweeps that exist."),
+    limit: int = typer.Option(None, "--limit", help="Only the first N samples of each split."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store (complete, partial or with other options)."),
+) -> None:
+    """Accumulate radar sweeps, rasterise BEV labels, store images and calibration into OUT/<split>.zarr.
+
+    Interrupted? Run the same command again: finished shards are kept.
+    """
+    options = PrepareOptions(
+        dataroot=str(dataroot), version=version, split=split, out=str(out), radar_sweeps=radar_sweeps,
+        radar_min_distance=radar_min_distance, object_motion_compensation=object_motion_compensation,
+        image_scale=image_scale, jpeg_quality=jpeg_quality, samples_per_shard=samples_per_shard, workers=workers,
+        on_error=on_error, missing_sweeps=missing_sweeps, limit=limit, overwrite=overwrite,
+    )
+    for summary in prepare(options):
+        print(summary.line())
+        for item in summary.skipped:
+            print(f"  skipped sample {item['token']}: {item['error']}")
