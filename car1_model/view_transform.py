@@ -12,6 +12,8 @@ u in [-0.5, W - 0.5); with ``align_corners=False`` this is grid_sample's [-1, 1)
 """
 from __future__ import annotations
 
+import contextlib
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -21,6 +23,14 @@ from car1_data.conventions import GRID_256, BevGrid
 from .config import ViewTransformConfig
 from .geometry import ego_to_pixel_matrices, voxel_centres
 from .layers import ConvBnAct
+
+
+def float32_region(device: torch.device) -> contextlib.AbstractContextManager:
+    """Autocast off (projection in float32: bf16 would round 799.6 px to 800); the meta device
+    (shape-only runs) has no autocast."""
+    if device.type == "meta":
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, enabled=False)
 
 
 def lift_to_voxels(
@@ -41,7 +51,7 @@ def lift_to_voxels(
     b, n_cam, c = features.shape[:3]
     height, width = image_size
     d_min, d_max = depth_range
-    with torch.autocast(device_type=features.device.type, enabled=False):
+    with float32_region(features.device):
         voxels = voxels.float()
         homogeneous = torch.cat([voxels, voxels.new_ones(voxels.shape[0], 1)], 1).t()  # (4, V)
         total = features.new_zeros((b, c, voxels.shape[0]), dtype=torch.float32)

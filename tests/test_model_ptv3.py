@@ -1,0 +1,209 @@
+"""PTv3 parts against naive references: sparse conv vs dense conv3d, patch attention vs a
+per-patch loop, serialisation codes vs slow per-point code, pooling and grid sampling vs loops."""
+from __future__ import annotations
+
+import itertools
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from car1_model.config import PTv3Config, preset
+from car1_model.ptv3 import (
+    PointTransformerV3,
+    SerializedAttention,
+    SubMConv3d,
+    build_level,
+    grid_sample_points,
+    hilbert_encode,
+    max_pool_features,
+    neighbour_table,
+    offsets_to_batch,
+    pool_clusters,
+    serialization_code,
+    z_order_encode,
+)
+
+
+def random_voxels(counts: list[int], extent: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distinct random voxel coordinates per sample: (coords (N, 3), batch (N,))."""
+    gen = torch.Generator().manual_seed(seed)
+    coords, batch = [], []
+    for b, n in enumerate(counts):
+        flat = torch.randperm(extent**3, generator=gen)[:n]
+        coords.append(torch.stack([flat // extent**2, (flat // extent) % extent, flat % extent], 1))
+        batch.append(torch.full((n,), b, dtype=torch.long))
+    return torch.cat(coords), torch.cat(batch)
+
+
+# --------------------------------------------------------------------------- serialisation
+
+
+def slow_morton(x: int, y: int, z: int, depth: int) -> int:
+    code = 0
+    for bit in range(depth):
+        code |= ((x >> bit) & 1) << (3 * bit + 2)
+        code |= ((y >> bit) & 1) << (3 * bit + 1)
+        code |= ((z >> bit) & 1) << (3 * bit)
+    return code
+
+
+def test_z_order_matches_per_point_reference():
+    coords, _ = random_voxels([300], 32, seed=1)
+    codes = z_order_encode(coords, 5)
+    expected = [slow_morton(*map(int, c), 5) for c in coords]
+    assert codes.tolist() == expected
+
+
+@pytest.mark.parametrize("depth", [1, 2, 3, 4])
+def test_hilbert_is_a_face_adjacent_bijection(depth):
+    side = 2**depth
+    cube = torch.tensor(list(itertools.product(range(side), repeat=3)))
+    codes = hilbert_encode(cube, depth)
+    # Every index exactly once...
+    assert torch.equal(codes.sort().values, torch.arange(side**3))
+    # ...and walking the indices in order steps to a face neighbour every time (the Hilbert
+    # property; the z-order curve fails it, which the next assert checks the test can see).
+    walk = cube[codes.argsort()]
+    assert (walk[1:] - walk[:-1]).abs().sum(1).eq(1).all()
+    if depth > 1:
+        z_walk = cube[z_order_encode(cube, depth).argsort()]
+        assert not (z_walk[1:] - z_walk[:-1]).abs().sum(1).eq(1).all()
+
+
+def test_hilbert_codes_nest_across_levels():
+    # A parent cell's index is its children's index >> 3: pooled levels stay on the same curve.
+    coords, _ = random_voxels([400], 16, seed=2)
+    assert torch.equal(hilbert_encode(coords, 4) >> 3, hilbert_encode(coords >> 1, 3))
+
+
+def test_trans_orders_swap_x_and_y_and_batch_is_the_top_key():
+    coords, batch = random_voxels([50, 60], 16, seed=3)
+    for base in ("z", "hilbert"):
+        swapped = serialization_code(coords[:, [1, 0, 2]], batch, base, 4)
+        assert torch.equal(serialization_code(coords, batch, base + "-trans", 4), swapped)
+        order = serialization_code(coords, batch, base, 4).argsort()
+        assert torch.equal(batch[order], batch.sort().values)  # samples stay contiguous
+
+
+# --------------------------------------------------------------------------- sparse conv
+
+
+@pytest.mark.parametrize("kernel", [3, 5])
+def test_sparse_conv_matches_dense_conv3d_at_occupied_voxels(kernel):
+    torch.manual_seed(0)
+    extent, c_in, c_out = 7, 5, 4
+    coords, batch = random_voxels([70, 40], extent, seed=4)
+    feat = torch.randn(coords.shape[0], c_in, dtype=torch.float64)
+    conv = SubMConv3d(c_in, c_out, kernel, bias=True).double()
+    with torch.no_grad():
+        conv.bias.normal_()
+    sparse = conv(feat, neighbour_table(coords, batch, kernel))
+
+    dense = torch.zeros(2, c_in, extent, extent, extent, dtype=torch.float64)
+    dense[batch, :, coords[:, 0], coords[:, 1], coords[:, 2]] = feat
+    weight = conv.weight.detach().view(kernel, kernel, kernel, c_in, c_out).permute(4, 3, 0, 1, 2)
+    out = F.conv3d(dense, weight, conv.bias.detach(), padding=kernel // 2)
+    expected = out[batch, :, coords[:, 0], coords[:, 1], coords[:, 2]]
+    torch.testing.assert_close(sparse, expected, rtol=1e-10, atol=1e-10)
+
+
+# --------------------------------------------------------------------------- patch attention
+
+
+def naive_patch_attention(attn: SerializedAttention, feat: torch.Tensor, order: torch.Tensor, batch: torch.Tensor, k: int) -> torch.Tensor:
+    """Loop over samples and patches: each run of K serialised points attends within its patch; a
+    short last patch attends to the sample's final K points; a sample under K points is one patch."""
+    n, c = feat.shape
+    heads, dh = attn.heads, c // attn.heads
+    q, key, v = attn.qkv(feat).split(c, dim=1)
+    out = torch.zeros(n, c, dtype=feat.dtype)
+    for b in batch.unique().tolist():
+        seq = [int(i) for i in order if batch[i] == b]
+        for start in range(0, len(seq), k):
+            chunk = seq[start : start + k]
+            context = chunk if len(chunk) == k or len(seq) < k else seq[len(seq) - k :]
+            for h in range(heads):
+                sl = slice(h * dh, (h + 1) * dh)
+                scores = q[chunk, sl] @ key[context, sl].T / math.sqrt(dh)
+                out[chunk, sl] = scores.softmax(-1) @ v[context, sl]
+    return attn.proj(out)
+
+
+def test_patch_attention_matches_per_patch_loop():
+    torch.manual_seed(0)
+    counts = [21, 5, 0, 16]  # a partial last patch, a sample below K, an empty one, an exact multiple
+    coords, batch = random_voxels(counts, 8, seed=5)
+    level = build_level(coords, batch, len(counts), ("hilbert", "z"), shuffle=False, cpe_kernel=3)
+    attn = SerializedAttention(channels=12, heads=3, patch_size=8, order_index=1).double()
+    feat = torch.randn(coords.shape[0], 12, dtype=torch.float64)
+    with torch.no_grad():
+        got = attn(feat, level)
+        expected = naive_patch_attention(attn, feat, level.orders[1], batch, 8)
+    torch.testing.assert_close(got, expected, rtol=1e-9, atol=1e-9)
+
+
+# --------------------------------------------------------------------------- pooling, grid sampling
+
+
+def test_pooling_matches_loop():
+    torch.manual_seed(0)
+    coords, batch = random_voxels([80, 50], 9, seed=6)
+    feat = torch.randn(coords.shape[0], 6)
+    cluster, coarse, coarse_batch = pool_clusters(coords, batch)
+    pooled = max_pool_features(feat, cluster, coarse.shape[0])
+    groups: dict[tuple, list[int]] = {}
+    for idx, (b, c) in enumerate(zip(batch.tolist(), (coords // 2).tolist())):
+        groups.setdefault((b, *c), []).append(idx)
+    assert coarse.shape[0] == len(groups)
+    for m in range(coarse.shape[0]):
+        members = groups[(int(coarse_batch[m]), *coarse[m].tolist())]
+        assert sorted(torch.nonzero(cluster == m).flatten().tolist()) == members
+        torch.testing.assert_close(pooled[m], feat[members].max(0).values)
+
+
+def test_grid_sampling_averages_points_per_voxel():
+    gen = torch.Generator().manual_seed(7)
+    xyz = torch.rand(300, 3, generator=gen) * torch.tensor([4.0, 4.0, 1.0]) - 2.0
+    feat = torch.randn(300, 3, generator=gen)
+    batch = offsets_to_batch(torch.tensor([180, 180, 300]))  # middle sample empty
+    vox = grid_sample_points(xyz, feat, batch, 0.5, (-2.0, -2.0, -1.0))
+    groups: dict[tuple, list[int]] = {}
+    for idx in range(300):
+        cell = tuple(int(v) for v in torch.floor((xyz[idx].double() - torch.tensor([-2.0, -2.0, -1.0]).double()) / 0.5))
+        groups.setdefault((int(batch[idx]), *cell), []).append(idx)
+    assert vox.feat.shape[0] == len(groups)
+    for members in groups.values():
+        voxel = vox.point_to_voxel[members]
+        assert voxel.unique().numel() == 1
+        torch.testing.assert_close(vox.feat[voxel[0]], feat[members].mean(0), rtol=1e-5, atol=1e-6)
+        assert int(vox.batch[voxel[0]]) == int(batch[members[0]])
+
+
+# --------------------------------------------------------------------------- the whole PTv3
+
+
+def test_ptv3_small_has_upstream_parameter_count():
+    # Pointcept's PTv3 with the same small config has 5,588,064 parameters.
+    assert sum(p.numel() for p in PointTransformerV3(PTv3Config()).parameters()) == 5_588_064
+
+
+def test_ptv3_samples_do_not_mix_and_tiny_clouds_work():
+    torch.manual_seed(0)
+    cfg = preset("tiny").ptv3
+    net = PointTransformerV3(cfg)
+    coords_a, _ = random_voxels([90], 40, seed=8)
+    coords_b, _ = random_voxels([1], 40, seed=9)  # one voxel: every level has a single point
+    feat_a, feat_b = torch.randn(90, cfg.in_channels), torch.randn(1, cfg.in_channels)
+    coords = torch.cat([coords_a, coords_b])
+    batch = torch.cat([torch.zeros(90, dtype=torch.long), torch.ones(1, dtype=torch.long)])
+    feat = torch.cat([feat_a, feat_b])
+    net.train()
+    out = net(feat, coords, batch, 2)
+    assert out.shape == (91, cfg.out_channels) and torch.isfinite(out).all()
+    net.eval()
+    with torch.no_grad():
+        together = net(feat, coords, batch, 2)
+        alone = net(feat_a, coords_a, torch.zeros(90, dtype=torch.long), 1)
+    torch.testing.assert_close(together[:90], alone, rtol=1e-5, atol=1e-5)
