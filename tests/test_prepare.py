@@ -1,0 +1,399 @@
+"""car1 prepare on the real slice, against nuscenes-devkit, shapely and hand computations."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import shapely
+import zarr
+from nuscenes.utils.data_classes import RadarPointCloud
+from nuscenes.utils.geometry_utils import BoxVisibility, view_points
+from pyquaternion import Quaternion
+
+from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, RADAR_ORDER, RADAR_POINT_COLUMNS
+from car1_data.errors import Car1InputError
+from car1_data.images import resize_matrix
+from car1_data.prepare import PrepareOptions, prepare, progress_path
+from car1_data.radar_accumulate import encode_radar_features
+from car1_data.store import decode_token, open_store, read_car1_attrs
+from tests.conftest import REAL_VERSION
+
+COL = {name: k for k, name in enumerate(RADAR_POINT_COLUMNS)}
+LIMIT = 8
+
+
+def _options(dataroot, out, **kw) -> PrepareOptions:
+    base = dict(dataroot=str(dataroot), version=REAL_VERSION, split="val", out=str(out), radar_sweeps=1,
+                limit=LIMIT, workers=1, progress=False)
+    base.update(kw)
+    return PrepareOptions(**base)
+
+
+@pytest.fixture(scope="module")
+def stores(real_dataroot, tmp_path_factory):
+    """The same samples prepared with and without object-motion compensation."""
+    out = tmp_path_factory.mktemp("prepared")
+    prepare(_options(real_dataroot, out / "omc"))
+    prepare(_options(real_dataroot, out / "raw", object_motion_compensation=False))
+    return open_store(out / "omc" / "val.zarr"), open_store(out / "raw" / "val.zarr")
+
+
+@pytest.fixture(scope="module")
+def devkit_filters_disabled():
+    """from_file_multisweep reads the class-level filter state: disable it for these tests only."""
+    RadarPointCloud.disable_filters()
+    yield
+    RadarPointCloud.default_filters()
+
+
+def _ref_pose(nusc, sample_token):
+    lidar = nusc.get("sample_data", nusc.get("sample", sample_token)["data"]["LIDAR_TOP"])
+    return nusc.get("ego_pose", lidar["ego_pose_token"]), nusc.get("calibrated_sensor", lidar["calibrated_sensor_token"])
+
+
+def test_store_describes_itself(stores):
+    omc, _ = stores
+    meta = omc.attrs["car1"]
+    assert meta["complete"] and meta["num_samples"] == LIMIT and meta["num_valid"] == LIMIT
+    assert meta["camera_order"] == list(CAMERA_ORDER) and meta["radar_order"] == list(RADAR_ORDER)
+    assert meta["radar"]["point_columns"] == list(RADAR_POINT_COLUMNS) and len(meta["radar"]["feature_names"]) == 42
+    assert meta["grids"]["200"]["resolution"] == 0.5 and meta["grids"]["256"]["x0"] == -51.2
+    assert meta["options"]["radar_sweeps"] == 1 and len(meta["options_hash"]) == 16
+    assert meta["image_size"] == [1000, 562]
+    assert omc["radar/points"].shape == (LIMIT, 5 * 1 * 125, 20)
+    # one sample per chunk, CRC32C on every array
+    for name in ("radar/points", "bev/vehicle_200", "camera/jpeg", "sample/token"):
+        codecs = omc[name].metadata.codecs[0]
+        assert codecs.chunk_shape[0] == 1
+        assert any(type(c).__name__ == "Crc32cCodec" for c in codecs.codecs)
+
+
+def test_radar_xyz_equal_devkit_multisweep_moved_into_ref(stores, real_nusc, devkit_filters_disabled):
+    _, raw = stores
+    checked = 0
+    for s in range(LIMIT):
+        token = decode_token(raw["sample/token"][s])
+        rec = real_nusc.get("sample", token)
+        pose, lidar_cs = _ref_pose(real_nusc, token)
+        n = int(raw["radar/count"][s])
+        points = raw["radar/points"][s][:n]
+        for sensor, channel in enumerate(RADAR_ORDER):
+            pc, _ = RadarPointCloud.from_file_multisweep(real_nusc, rec, channel, "LIDAR_TOP", nsweeps=1, min_distance=1.0)
+            # devkit result is in the LIDAR_TOP sensor frame at t_ref: move it into ref (ego at t_ref)
+            xyz = np.array([Quaternion(lidar_cs["rotation"]).rotate(p) for p in pc.points[:3].T]).reshape(-1, 3)
+            xyz = xyz + np.array(lidar_cs["translation"])
+            ours = points[points[:, COL["sensor"]] == sensor]
+            assert len(ours) == pc.nbr_points()
+            np.testing.assert_allclose(ours[:, :3], xyz, rtol=0, atol=2e-5 * max(1.0, np.abs(xyz).max()))
+            np.testing.assert_array_equal(ours[:, COL["rcs"]], pc.points[5].astype(np.float32))
+            np.testing.assert_array_equal(ours[:, COL["dyn_prop"]], pc.points[3])
+            np.testing.assert_array_equal(ours[:, COL["invalid_state"]], pc.points[14])
+            checked += len(ours)
+        assert (points[n:] == 0).all() if n < len(points) else True
+        assert (raw["radar/points"][s][n:] == 0).all()
+    assert checked > 1000
+
+
+def test_velocities_rotated_into_ref_by_hand(stores, real_nusc):
+    omc, raw = stores
+    for s in (0, LIMIT - 1):
+        token = decode_token(raw["sample/token"][s])
+        rec = real_nusc.get("sample", token)
+        pose, _ = _ref_pose(real_nusc, token)
+        n = int(raw["radar/count"][s])
+        points = raw["radar/points"][s][:n]
+        for sensor, channel in enumerate(RADAR_ORDER):
+            sd = real_nusc.get("sample_data", rec["data"][channel])
+            cs = real_nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+            sweep_pose = real_nusc.get("ego_pose", sd["ego_pose_token"])
+            # sensor -> ref rotation by quaternion algebra: q_ref^-1 * q_ego(t) * q_sensor
+            q = Quaternion(pose["rotation"]).inverse * Quaternion(sweep_pose["rotation"]) * Quaternion(cs["rotation"])
+            raw_pc = RadarPointCloud.from_file(str(Path(real_nusc.dataroot) / sd["filename"]),
+                                               invalid_states=list(range(18)), dynprop_states=list(range(8)),
+                                               ambig_states=list(range(5)))
+            raw_pc.remove_close(1.0)
+            ours = points[points[:, COL["sensor"]] == sensor]
+            for vx, vy, k in ((8, 9, COL["vx_comp"]), (6, 7, COL["vx"])):
+                v = np.array([q.rotate([a, b, 0.0]) for a, b in zip(raw_pc.points[vx], raw_pc.points[vy])]).reshape(-1, 3)
+                np.testing.assert_allclose(ours[:, k], v[:, 0], atol=1e-4)
+                np.testing.assert_allclose(ours[:, k + 1], v[:, 1], atol=1e-4)
+            if channel in ("RADAR_BACK_LEFT", "RADAR_BACK_RIGHT") and len(ours):
+                # a rear radar faces backwards: its frame's velocities differ from ref's (the devkit's flaw)
+                assert not np.allclose(ours[:, COL["vx_comp"]], raw_pc.points[8], atol=1e-3)
+        # object-motion compensation: x, y += v_comp * dt; everything else unchanged
+        moved = omc["radar/points"][s][:n]
+        np.testing.assert_allclose(moved[:, 0], points[:, 0] + points[:, COL["vx_comp"]] * points[:, COL["dt"]], atol=1e-4)
+        np.testing.assert_allclose(moved[:, 1], points[:, 1] + points[:, COL["vy_comp"]] * points[:, COL["dt"]], atol=1e-4)
+        np.testing.assert_array_equal(moved[:, 2:], points[:, 2:])
+        assert np.abs(points[:, COL["dt"]]).max() < 0.1  # key frames only: within one radar period of t_ref
+
+
+def test_features_are_carl1_encoding(stores):
+    omc, _ = stores
+    n = int(omc["radar/count"][0])
+    points, features = omc["radar/points"][0][:n], omc["radar/features"][0][:n]
+    names = omc.attrs["car1"]["radar"]["feature_names"]
+    np.testing.assert_array_equal(features, encode_radar_features(points))
+    for k in range(n):  # a naive per-point encoding as reference
+        p = points[k]
+        expect = [p[COL["rcs"]], p[COL["vx_comp"]], p[COL["vy_comp"]], p[COL["dt"]]]
+        expect += [float(p[COL["dyn_prop"]] == v) for v in range(8)]
+        expect += [float(p[COL["ambig_state"]] == v) for v in range(5)]
+        expect += [float(p[COL["invalid_state"]] == v) for v in range(18)]
+        expect += [float(p[COL["pdh0"]] > v) for v in range(7)]
+        np.testing.assert_array_equal(features[k], np.array(expect, dtype=np.float32))
+    assert names[4] == "dyn_prop=0" and names[-1] == "pdh0>6"
+
+
+def _devkit_footprints_in_ref(nusc, token):
+    pose, _ = _ref_pose(nusc, token)
+    out = []
+    for ann_token in nusc.get("sample", token)["anns"]:
+        box = nusc.get_box(ann_token)
+        box.translate(-np.array(pose["translation"]))
+        box.rotate(Quaternion(pose["rotation"]).inverse)
+        ann = nusc.get("sample_annotation", ann_token)
+        out.append((ann["category_name"], int(ann["visibility_token"]), box.bottom_corners()[:2].T))
+    return out
+
+
+@pytest.mark.parametrize("grid", [GRID_200, GRID_256], ids=["200", "256"])
+def test_masks_equal_shapely_rasterisation(stores, real_nusc, grid):
+    omc, _ = stores
+    cx, cy = grid.cell_centers()
+    near_edge_allowed = 0
+    for s in range(LIMIT):
+        token = decode_token(omc["sample/token"][s])
+        expect = np.zeros(grid.shape, dtype=np.uint8)
+        edges = []
+        for category, visibility, corners in _devkit_footprints_in_ref(real_nusc, token):
+            if not category.startswith("vehicle."):
+                continue
+            polygon = shapely.Polygon(corners)
+            inside = shapely.intersects_xy(polygon, cx, cy)  # inside or on the boundary
+            expect = np.maximum(expect, np.where(inside, visibility, 0).astype(np.uint8))
+            edges.append(polygon.boundary)
+        stored = omc[f"bev/visibility_{grid.name}"][s]
+        differ = np.argwhere(stored != expect)
+        # footprints are stored as float32: only a cell centre within 1e-5 m of an edge may flip
+        for i, j in differ:
+            point = shapely.Point(cx[i, j], cy[i, j])
+            assert min(e.distance(point) for e in edges) < 1e-5, (token, i, j)
+            near_edge_allowed += 1
+        np.testing.assert_array_equal(omc[f"bev/vehicle_{grid.name}"][s], (stored >= 2).astype(np.uint8))
+        assert (stored > 0).sum() > 50
+    assert near_edge_allowed <= 2
+
+
+def test_box_centres_project_like_devkit_scaled_to_stored_size(stores, real_nusc):
+    omc, _ = stores
+    w, h = omc.attrs["car1"]["image_size"]
+    S = resize_matrix((1600, 900), (w, h))
+    checked = 0
+    for s in range(0, LIMIT, 3):
+        token = decode_token(omc["sample/token"][s])
+        rec = real_nusc.get("sample", token)
+        count = int(omc["boxes/count"][s])
+        centers = omc["boxes/center"][s][:count].astype(np.float64)
+        K_all, cam_to_ego = omc["camera/intrinsics"][s], omc["camera/cam_to_ego"][s]
+        for c, channel in enumerate(CAMERA_ORDER):
+            _, boxes, K = real_nusc.get_sample_data(rec["data"][channel], box_vis_level=BoxVisibility.ANY)
+            ego_to_cam = np.linalg.inv(cam_to_ego[c])
+            for box in boxes:
+                if box.center[2] < 1.0:
+                    continue
+                k = rec["anns"].index(box.token)
+                theirs = S @ np.append(view_points(box.center[:, None], K, normalize=True)[:2, 0], 1.0)
+                p = ego_to_cam[:3, :3] @ centers[k] + ego_to_cam[:3, 3]
+                ours = K_all[c] @ p
+                np.testing.assert_allclose(ours[:2] / ours[2], theirs[:2], atol=2e-3)  # float32 box centres
+                checked += 1
+        # the stored image is the original resized: compare against an independent resize
+        original = cv2.imread(str(Path(real_nusc.dataroot) / real_nusc.get("sample_data", rec["data"]["CAM_FRONT"])["filename"]))
+        size = int(omc["camera/jpeg_size"][s][1])
+        stored = cv2.imdecode(omc["camera/jpeg"][s][1][:size], cv2.IMREAD_COLOR)
+        assert stored.shape == (h, w, 3)
+        reference = cv2.resize(original, (w, h), interpolation=cv2.INTER_AREA)
+        psnr = cv2.PSNR(stored, reference)
+        assert psnr > 35, psnr
+    assert checked > 50
+
+
+def test_labels_and_boxes_consistent(stores, real_nusc):
+    omc, _ = stores
+    meta = omc.attrs["car1"]
+    token = decode_token(omc["sample/token"][2])
+    anns = real_nusc.get("sample", token)["anns"]
+    count = int(omc["boxes/count"][2])
+    assert count == len(anns)
+    cats = [meta["categories"][c] for c in omc["boxes/category"][2][:count]]
+    assert cats == [real_nusc.get("sample_annotation", a)["category_name"] for a in anns]
+    assert (omc["boxes/category"][2][count:] == -1).all()
+    assert meta["scenes"][int(omc["sample/scene"][2])]["name"] == real_nusc.get("scene", real_nusc.get("sample", token)["scene_token"])["name"]
+
+
+# --------------------------------------------------------------------------- sweeps
+
+
+def test_missing_sweeps_fail_names_file_and_remedies(real_dataroot, tmp_path):
+    with pytest.raises(Car1InputError) as err:
+        prepare(_options(real_dataroot, tmp_path, radar_sweeps=7))
+    message = str(err.value)
+    assert "sweeps/RADAR_" in message and "is missing" in message
+    assert "--missing-sweeps skip" in message and "--radar-sweeps 1" in message
+    assert not (tmp_path / "val.zarr").exists()  # refused before anything was written
+
+
+def test_missing_sweeps_skip_records_sweeps_per_radar(real_dataroot, tmp_path):
+    prepare(_options(real_dataroot, tmp_path, radar_sweeps=7, missing_sweeps="skip", limit=4))
+    store = open_store(tmp_path / "val.zarr")
+    assert store["radar/points"].shape[1] == 5 * 7 * 125
+    sweeps = store["radar/sweeps"][:]
+    assert sweeps.shape == (4, 5) and (sweeps >= 1).all() and (sweeps <= 7).all()
+    for s in range(4):
+        n = int(store["radar/count"][s])
+        used = store["radar/points"][s][:n, COL["sweep"]]
+        for sensor in range(5):
+            rows = store["radar/points"][s][:n][store["radar/points"][s][:n, COL["sensor"]] == sensor]
+            assert set(np.unique(rows[:, COL["sweep"]]).astype(int)) <= set(range(sweeps[s, sensor]))
+        assert used.max() < sweeps[s].max()
+
+
+# --------------------------------------------------------------------------- resume and bad input
+
+
+def _run_cli(*args, **kw):
+    return subprocess.Popen([sys.executable, "-m", "cli", "prepare", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)
+
+
+def _assert_stores_equal(a: Path, b: Path):
+    za, zb = zarr.open_group(str(a), mode="r"), zarr.open_group(str(b), mode="r")
+    meta_a, meta_b = dict(za.attrs["car1"]), dict(zb.attrs["car1"])
+    assert meta_a == meta_b
+    for spec_name in _array_names(za):
+        np.testing.assert_array_equal(za[spec_name][:], zb[spec_name][:], err_msg=spec_name)
+
+
+def _array_names(group) -> list[str]:
+    out = []
+    for name, member in group.members(max_depth=None):
+        if isinstance(member, zarr.Array):
+            out.append(name)
+    return sorted(out)
+
+
+def test_kill_9_then_resume_equals_uninterrupted(real_dataroot, tmp_path):
+    args = ["--dataroot", str(real_dataroot), "--version", REAL_VERSION, "--split", "val", "--radar-sweeps", "1",
+            "--limit", "12", "--samples-per-shard", "3", "--workers", "1"]
+    reference = _run_cli(*args, "--out", str(tmp_path / "reference"))
+    assert reference.wait(timeout=300) == 0, reference.stderr.read()
+    out = tmp_path / "killed"
+    victim = _run_cli(*args, "--out", str(out), start_new_session=True)
+    progress = progress_path(out, "val")
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(progress.glob("shard-*.json"))) < 1:
+        time.sleep(0.05)
+    os.killpg(victim.pid, signal.SIGKILL)
+    victim.wait()
+    finished = len(list(progress.glob("shard-*.json")))
+    assert 1 <= finished < 4, "the kill must land mid-run"
+    assert not read_car1_attrs(out / "val.zarr")["complete"]
+    with pytest.raises(Car1InputError, match="incomplete"):
+        open_store(out / "val.zarr")
+    resumed = _run_cli(*args, "--out", str(out))
+    assert resumed.wait(timeout=300) == 0, resumed.stderr.read()
+    _assert_stores_equal(tmp_path / "reference" / "val.zarr", out / "val.zarr")
+    assert not progress.exists()
+    # the same command on a complete store does nothing
+    again = _run_cli(*args, "--out", str(out))
+    assert again.wait(timeout=300) == 0 and "already complete" in again.stdout.read()
+
+
+def _dataroot_copy(real_dataroot: Path, tmp_path: Path) -> Path:
+    """Tables copied (they may get corrupted), sample files linked (some get replaced)."""
+    root = tmp_path / "root"
+    shutil.copytree(real_dataroot / REAL_VERSION, root / REAL_VERSION)
+    os.symlink(real_dataroot / "maps", root / "maps")
+    for folder in (real_dataroot / "samples").iterdir():
+        (root / "samples" / folder.name).mkdir(parents=True)
+        for f in folder.iterdir():
+            os.symlink(f, root / "samples" / folder.name / f.name)
+    return root
+
+
+def _sample_file(real_nusc, sample_index: int, channel: str) -> str:
+    scene = next(s for s in real_nusc.scene if s["name"] == "scene-0523")
+    token = scene["first_sample_token"]
+    for _ in range(sample_index):
+        token = real_nusc.get("sample", token)["next"]
+    return token, real_nusc.get("sample_data", real_nusc.get("sample", token)["data"][channel])["filename"]
+
+
+@pytest.mark.parametrize("damage", ["missing_jpeg", "truncated_jpeg", "truncated_pcd"])
+def test_bad_sample_file_fail_then_skip(real_dataroot, real_nusc, tmp_path, damage):
+    root = _dataroot_copy(real_dataroot, tmp_path)
+    channel = "RADAR_FRONT_LEFT" if damage == "truncated_pcd" else "CAM_BACK"
+    token, rel = _sample_file(real_nusc, 5, channel)
+    target = root / rel
+    blob = target.read_bytes()
+    target.unlink()
+    if damage == "truncated_jpeg":
+        target.write_bytes(blob[: len(blob) // 3])
+    elif damage == "truncated_pcd":
+        target.write_bytes(blob[: blob.index(b"DATA binary") + 12 + 43 * 3])
+    out = tmp_path / "out"
+    opts = _options(root, out, samples_per_shard=4)
+    with pytest.raises(Car1InputError) as err:
+        prepare(opts)
+    assert f"sample {token}" in str(err.value) and Path(rel).name in str(err.value)
+    assert "resumable" in str(err.value)
+    assert not read_car1_attrs(out / "val.zarr")["complete"]
+    # the first shard (samples 0-3) finished and stays; skip finishes the rest
+    assert (progress_path(out, "val") / "shard-000000.json").exists()
+    [summary] = prepare(PrepareOptions(**{**opts.__dict__, "on_error": "skip"}))
+    assert summary.samples == LIMIT - 1 and [s["token"] for s in summary.skipped] == [token]
+    store = open_store(out / "val.zarr")
+    meta = store.attrs["car1"]
+    assert meta["num_valid"] == LIMIT - 1 and meta["skipped"][0]["token"] == token
+    assert store["sample/valid"][:].tolist() == [1] * 5 + [0] + [1] * (LIMIT - 6)
+    assert decode_token(store["sample/token"][5]) == token
+
+
+def test_bad_input_cli_one_line_exit_2(real_dataroot, tmp_path):
+    root = _dataroot_copy(real_dataroot, tmp_path)
+    (root / REAL_VERSION / "sample_annotation.json").write_text('[{"token": ')
+    p = _run_cli("--dataroot", str(root), "--version", REAL_VERSION, "--split", "val", "--out", str(tmp_path / "o"))
+    p.wait(timeout=120)
+    err = p.stderr.read()
+    assert p.returncode == 2 and "sample_annotation.json: not valid JSON" in err and "Traceback" not in err
+    p = _run_cli("--dataroot", str(real_dataroot), "--version", REAL_VERSION, "--split", "val", "--out",
+                 str(tmp_path / "o"), "--on-error", "maybe")
+    p.wait(timeout=120)
+    assert p.returncode == 2 and "--on-error maybe" in p.stderr.read()
+
+
+def test_other_options_against_existing_store_refused(real_dataroot, tmp_path):
+    prepare(_options(real_dataroot, tmp_path, limit=2))
+    with pytest.raises(Car1InputError, match=r"prepared with other options \(jpeg_quality: 95 there, 80 now\).*--overwrite"):
+        prepare(_options(real_dataroot, tmp_path, limit=2, jpeg_quality=80))
+    [summary] = prepare(_options(real_dataroot, tmp_path, limit=2, jpeg_quality=80, overwrite=True))
+    assert summary.samples == 2 and read_car1_attrs(tmp_path / "val.zarr")["options"]["jpeg_quality"] == 80
+    (tmp_path / "junk" / "val.zarr").mkdir(parents=True)
+    with pytest.raises(Car1InputError, match="val.zarr exists and is not a car1 store"):
+        prepare(_options(real_dataroot, tmp_path / "junk", limit=2))
+
+
+def test_parallel_workers_equal_single_worker(real_dataroot, tmp_path):
+    prepare(_options(real_dataroot, tmp_path / "one", limit=6, samples_per_shard=2))
+    prepare(_options(real_dataroot, tmp_path / "two", limit=6, samples_per_shard=2, workers=2))
+    _assert_stores_equal(tmp_path / "one" / "val.zarr", tmp_path / "two" / "val.zarr")
