@@ -1,4 +1,5 @@
-"""``car1 inspect``: index a split and report what a prepare run would find."""
+"""``car1 inspect``: report what a prepare run would find in a dataroot, or what a prepared
+store holds (``car1 inspect X.zarr``, with ``--verify`` reading every chunk)."""
 from __future__ import annotations
 
 import json
@@ -6,10 +7,14 @@ import os
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import typer
 
-from car1_data.conventions import MIN_TARGET_VISIBILITY, VEHICLE_CATEGORY_PREFIX
+from car1_data.conventions import MIN_TARGET_VISIBILITY, RADAR_ORDER, VEHICLE_CATEGORY_PREFIX
+from car1_data.errors import Car1InputError
 from car1_data.nuscenes_index import NuScenesIndex, build_index
+from car1_data.prepare import progress_path, store_path
+from car1_data.store import SCHEMA_VERSION, read_car1_attrs, store_arrays
 from cli.common import input_errors_exit_2
 from cli.app import app
 
@@ -53,16 +58,258 @@ def summarise_index(index: NuScenesIndex) -> dict:
     }
 
 
+# --------------------------------------------------------------------------- a prepared store
+
+
+def _tree_bytes(path: Path) -> int:
+    """Bytes of the files under ``path`` (file sizes, not allocated blocks)."""
+    total = 0
+    for folder, _dirs, files in os.walk(path):
+        total += sum(os.path.getsize(os.path.join(folder, f)) for f in files)
+    return total
+
+
+def _stats(values: np.ndarray) -> dict:
+    if len(values) == 0:
+        return {"mean": None, "min": None, "max": None}
+    return {"mean": float(np.mean(values)), "min": int(np.min(values)), "max": int(np.max(values))}
+
+
+def _expected_array_names(meta: dict) -> list[str]:
+    """The arrays a store of this schema must have (capacities from its attrs)."""
+    try:
+        specs = store_arrays(int(meta["radar"]["capacity"]), int(meta["boxes"]["capacity"]), int(meta["jpeg_capacity"]))
+    except (KeyError, TypeError, ValueError):
+        return []
+    return [spec.name for spec in specs]
+
+
+def _open_arrays(path: Path) -> dict:
+    import zarr
+
+    group = zarr.open_group(str(path), mode="r")
+    return {name: node for name, node in group.members(max_depth=None) if isinstance(node, zarr.Array)}
+
+
+def summarise_store(path: Path) -> dict:
+    """What ``car1 inspect X.zarr`` reports: schema, options, completeness, samples, bytes
+    on disk per array and per sample, radar point statistics. Reads only small arrays."""
+    path = Path(path)
+    meta = read_car1_attrs(path)
+    arrays = _open_arrays(path)
+    num_samples = int(meta.get("num_samples") or 0)
+    expected = _expected_array_names(meta)
+    missing = [name for name in expected if name not in arrays]
+
+    valid = np.asarray(arrays["sample/valid"][:], dtype=bool) if "sample/valid" in arrays else np.zeros(num_samples, bool)
+    per_array = {}
+    for name, array in sorted(arrays.items()):
+        size = _tree_bytes(path / name)
+        per_array[name] = {"dtype": str(array.dtype), "shape": list(array.shape), "bytes": size,
+                           "bytes_per_sample": size / max(num_samples, 1)}
+    total = _tree_bytes(path)
+
+    radar: dict = {}
+    if "radar/count" in arrays:
+        radar["points_per_sample"] = _stats(np.asarray(arrays["radar/count"][:])[valid])
+    if "radar/sweeps" in arrays:
+        sweeps = np.asarray(arrays["radar/sweeps"][:])[valid]
+        radar["sweeps_per_radar"] = {name: _stats(sweeps[:, k]) for k, name in enumerate(meta.get("radar_order", RADAR_ORDER))}
+    boxes = _stats(np.asarray(arrays["boxes/count"][:])[valid]) if "boxes/count" in arrays else None
+
+    progress = None
+    split = meta.get("split")
+    if not meta.get("complete") and split and store_path(path.parent, split).resolve() == path.resolve():
+        progress_dir = progress_path(path.parent, split)
+        per = max(int(meta.get("samples_per_shard") or 1), 1)
+        progress = {"shards_finished": len(list(progress_dir.glob("shard-*.json"))) if progress_dir.is_dir() else 0,
+                    "shards_total": -(-num_samples // per)}
+
+    return {
+        "store": str(path),
+        "schema_version": meta.get("schema_version"),
+        "schema_version_read_by_this_car1": SCHEMA_VERSION,
+        "car1_version": meta.get("car1_version"),
+        "complete": bool(meta.get("complete")),
+        "progress": progress,
+        "nuscenes_version": meta.get("nuscenes_version"),
+        "split": split,
+        "dataroot": meta.get("dataroot"),
+        "options": meta.get("options"),
+        "options_hash": meta.get("options_hash"),
+        "samples": {
+            "total": num_samples,
+            "valid": int(valid.sum()),
+            "skipped": len(meta.get("skipped") or []),
+            "skipped_samples": meta.get("skipped") or [],
+        },
+        "bytes": {"total": total, "per_sample": total / max(num_samples, 1), "arrays": per_array},
+        "missing_arrays": missing,
+        "radar": radar,
+        "boxes_per_sample": boxes,
+    }
+
+
+# Arrays that are never all zero for a written sample. zarr writes no file for a shard whose
+# chunks all equal the fill value (0), so an absent shard file is normal for, e.g., the boxes
+# of empty scenes or sample/scene of scene 0; for these arrays it means a lost file.
+NEVER_ZERO_FOR_WRITTEN_SAMPLES = (
+    "sample/token", "sample/timestamp", "sample/ego_to_global", "sample/valid",
+    "camera/jpeg", "camera/jpeg_size", "camera/image_size", "camera/intrinsics",
+    "camera/cam_to_ego", "camera/timestamp", "radar/sweeps",
+)
+TOKEN_AND_TIME = ("sample/token", "sample/timestamp")  # written for skipped samples too
+
+
+def verify_store(path: Path) -> dict:
+    """Read every chunk of every array. zarr-python checks each chunk's CRC32C (and each
+    shard index's) and raises on a mismatch; a failing shard is re-read chunk by chunk to
+    name the samples. A shard whose file is absent reads silently as zeros: it is a failure
+    where the array cannot be all zero for the samples it holds."""
+    path = Path(path)
+    meta = read_car1_attrs(path)
+    arrays = _open_arrays(path)
+    failures: list[dict] = []
+    missing_shards: list[dict] = []
+    absent_zero_shards: list[dict] = []
+    chunks_read = 0
+    valid = None
+    if "sample/valid" in arrays:
+        try:
+            valid = np.asarray(arrays["sample/valid"][:], dtype=bool)
+        except Exception:  # noqa: BLE001 - reported when the loop below reads it
+            valid = None
+    for name, array in sorted(arrays.items()):
+        num_samples = array.shape[0]
+        per = (array.shards or array.chunks)[0]
+        trailing = (0,) * (array.ndim - 1)
+        for shard, start in enumerate(range(0, num_samples, per)):
+            stop = min(start + per, num_samples)
+            key = array.metadata.encode_chunk_key((shard, *trailing))
+            if not (path / name / key).is_file():
+                item = {"array": name, "shard": shard, "samples": [start, stop - 1], "file": f"{name}/{key}"}
+                written = valid is None or bool(valid[start:stop].any()) or name in TOKEN_AND_TIME
+                lost = name in NEVER_ZERO_FOR_WRITTEN_SAMPLES and written and meta.get("complete")
+                (missing_shards if lost else absent_zero_shards).append(item)
+                continue
+            try:
+                array[start:stop]
+                chunks_read += stop - start
+                continue
+            except Exception:  # noqa: BLE001 - any decode error is a finding, located below
+                pass
+            for sample in range(start, stop):
+                try:
+                    array[sample]
+                except Exception as err:  # noqa: BLE001
+                    failures.append({"array": name, "sample": sample, "error": f"{type(err).__name__}: {err}"})
+                chunks_read += 1
+    problems = []
+    if not meta.get("complete"):
+        problems.append("store is incomplete (prepare was interrupted); run the same car1 prepare command again")
+    if meta.get("schema_version") != SCHEMA_VERSION:
+        problems.append(f"schema version {meta.get('schema_version')}, this car1 reads {SCHEMA_VERSION}")
+    missing_arrays = [n for n in _expected_array_names(meta) if n not in arrays]
+    if missing_arrays:
+        problems.append(f"missing arrays: {', '.join(missing_arrays)}")
+    if missing_shards:
+        problems.append(f"{len(missing_shards)} shard files missing")
+    if failures:
+        problems.append(f"{len(failures)} chunks fail to read (checksum mismatch or corrupt data)")
+    if meta.get("complete") and "sample/valid" in arrays and not failures and not missing_shards:
+        valid = int(np.asarray(arrays["sample/valid"][:]).sum())
+        if meta.get("num_valid") is not None and valid != meta["num_valid"]:
+            problems.append(f"sample/valid counts {valid} valid samples, attrs car1.num_valid says {meta['num_valid']}")
+    return {"ok": not problems, "problems": problems, "chunks_read": chunks_read, "failures": failures,
+            "missing_shards": missing_shards, "absent_all_zero_shards": absent_zero_shards}
+
+
+def _print_store_summary(summary: dict) -> None:
+    samples = summary["samples"]
+    state = "complete" if summary["complete"] else "INCOMPLETE"
+    if summary["progress"]:
+        state += f" ({summary['progress']['shards_finished']}/{summary['progress']['shards_total']} shards finished)"
+    print(f"{summary['store']}: car1 store, schema {summary['schema_version']} (this car1 reads "
+          f"{summary['schema_version_read_by_this_car1']}), written by car1 {summary['car1_version']}, {state}")
+    print(f"{summary['nuscenes_version']} {summary['split']} from {summary['dataroot']}")
+    print(f"samples: {samples['total']}  valid: {samples['valid']}  skipped: {samples['skipped']}")
+    for item in samples["skipped_samples"]:
+        print(f"  skipped sample {item.get('index')} {item.get('token')}: {item.get('error')}")
+    options = summary["options"] or {}
+    print("options: " + ", ".join(f"{k}={v}" for k, v in options.items()) + f"  (hash {summary['options_hash']})")
+    size = summary["bytes"]
+    print(f"on disk: {size['total'] / 1e6:.1f} MB, {size['per_sample'] / 1e6:.3f} MB per sample")
+    width = max(len(name) for name in size["arrays"]) if size["arrays"] else 0
+    for name, info in size["arrays"].items():
+        shape = "x".join(str(s) for s in info["shape"])
+        print(f"  {name:<{width}}  {info['dtype']:<7} {shape:<16} {info['bytes'] / 1e6:9.3f} MB  "
+              f"{info['bytes_per_sample'] / 1e3:9.1f} kB/sample")
+    if summary["missing_arrays"]:
+        print("missing arrays: " + ", ".join(summary["missing_arrays"]))
+    radar = summary["radar"]
+    if radar.get("points_per_sample"):
+        p = radar["points_per_sample"]
+        if p["mean"] is not None:
+            print(f"radar points per sample: mean {p['mean']:.1f}, min {p['min']}, max {p['max']}")
+    for name, s in radar.get("sweeps_per_radar", {}).items():
+        if s["mean"] is not None:
+            print(f"  {name:<18} sweeps: mean {s['mean']:.2f}, min {s['min']}, max {s['max']}")
+    boxes = summary["boxes_per_sample"]
+    if boxes and boxes["mean"] is not None:
+        print(f"boxes per sample: mean {boxes['mean']:.1f}, min {boxes['min']}, max {boxes['max']}")
+
+
+def _print_verify(result: dict) -> None:
+    absent = len(result["absent_all_zero_shards"])
+    print(f"verify: {result['chunks_read']} chunks read" + (f"; {absent} shards without a file read as all zero "
+                                                           f"(zarr writes no all-zero shard)" if absent else ""))
+    for item in result["missing_shards"]:
+        print(f"  missing shard file {item['file']} (samples {item['samples'][0]}..{item['samples'][1]})")
+    for item in result["failures"]:
+        print(f"  {item['array']} sample {item['sample']}: {item['error']}")
+    for problem in result["problems"]:
+        print(f"  FAILED: {problem}")
+    if result["ok"]:
+        print("verify: OK (every chunk read, checksums match, store complete)")
+
+
+def inspect_store(store: Path, verify: bool, as_json: bool) -> int:
+    """Report on a prepared store; returns the exit code (1 when --verify finds a problem)."""
+    summary = summarise_store(store)
+    result = verify_store(store) if verify else None
+    if as_json:
+        print(json.dumps({**summary, "verify": result}, indent=2))
+    else:
+        _print_store_summary(summary)
+        if result is not None:
+            _print_verify(result)
+    return 1 if result is not None and not result["ok"] else 0
+
+
 @app.command("inspect")
 @input_errors_exit_2
 def inspect(
-    dataroot: Path = typer.Option(..., "--dataroot", help="nuScenes dataroot (holds the version folder, samples/, sweeps/)."),
+    store: Path = typer.Argument(None, help="A prepared store (OUT/<split>.zarr) to report on; leave out to inspect a dataroot instead."),
+    dataroot: Path = typer.Option(None, "--dataroot", help="nuScenes dataroot (holds the version folder, samples/, sweeps/)."),
     version: str = typer.Option("v1.0-trainval", "--version", help="Version folder, e.g. v1.0-trainval, v1.0-mini."),
     split: str = typer.Option("val", "--split", help="Split: train, val, test, mini_train, mini_val, ..., 'all', or a name from <version>/splits.json."),
     radar_sweeps: int = typer.Option(7, "--radar-sweeps", help="Radar sweeps per radar to follow back from each key frame."),
+    verify: bool = typer.Option(False, "--verify", help="With a store: read every chunk of every array; exit 1 on a checksum failure, a missing shard or an incomplete store."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ) -> None:
-    """Index a split (devkit opened once) and report samples, boxes and missing files."""
+    """Report on a prepared store (car1 inspect X.zarr [--verify]), or index a dataroot's split
+    (car1 inspect --dataroot D) and report samples, boxes and missing files."""
+    if store is not None:
+        if dataroot is not None:
+            raise Car1InputError(f"give either a store ({store}) or --dataroot ({dataroot}), not both")
+        code = inspect_store(store, verify, as_json)
+        if code:
+            raise typer.Exit(code=code)
+        return
+    if dataroot is None:
+        raise Car1InputError("give a prepared store (car1 inspect OUT/val.zarr) or --dataroot D to inspect a nuScenes dataroot")
+    if verify:
+        raise Car1InputError("--verify: only with a store (car1 inspect OUT/val.zarr --verify)")
     index = build_index(dataroot, version, split, radar_sweeps=radar_sweeps)
     summary = summarise_index(index)
     if as_json:
