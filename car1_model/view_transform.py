@@ -67,7 +67,8 @@ def lift_to_voxels(
             gy = (v + 0.5) * (2.0 / height) - 1.0
             valid = (depth >= d_min) & (depth <= d_max) & (gx >= -1) & (gx < 1) & (gy >= -1) & (gy < 1)
             grid = torch.stack([gx, gy], -1).unsqueeze(1)  # (B, 1, V, 2)
-            sampled = F.grid_sample(features[:, cam].float(), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+            # "border": a voxel inside the image but near its edge must not fade towards zero.
+            sampled = F.grid_sample(features[:, cam].float(), grid, mode="bilinear", padding_mode="border", align_corners=False)
             mask = valid.unsqueeze(1).float()
             total = total + sampled[:, :, 0] * mask
             seen = seen + mask

@@ -1,0 +1,111 @@
+"""Vehicle IoU as the field reports it: intersection and union summed over the whole split.
+
+Protocols
+---------
+``visible`` (SimpleBEV / BEVCar / CaR1): target = vehicles with visibility token >= 2; cells of
+    visibility-1 vehicles that no visible vehicle covers are ignored (valid = 0).
+``all``: target = every vehicle cell (visibility >= 1), nothing ignored.
+Distance bands are square bands on the 200 grid (max(|x|, |y|) of the cell centre, metres):
+0-20, 20-35, 35-50, as BEVCar. Conditions come from the scene description: night, rain, and
+day = neither.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from car1_data.conventions import GRID_200
+
+DISTANCE_BANDS: tuple[tuple[float, float], ...] = ((0.0, 20.0), (20.0, 35.0), (35.0, 50.0))
+CONDITIONS: tuple[str, ...] = ("day", "night", "rain")
+THRESHOLD = 0.5
+
+
+def distance_band_masks(device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+    """Band name -> (200, 200) bool mask of the cells whose centre falls in the band."""
+    x, y = GRID_200.cell_centers()
+    chebyshev = np.maximum(np.abs(x), np.abs(y))
+    return {f"{lo:g}-{hi:g}m": torch.as_tensor((chebyshev >= lo) & (chebyshev < hi), device=device)
+            for lo, hi in DISTANCE_BANDS}
+
+
+def condition_of(night: bool, rain: bool) -> list[str]:
+    """The condition subsets a sample belongs to."""
+    out = []
+    if night:
+        out.append("night")
+    if rain:
+        out.append("rain")
+    if not night and not rain:
+        out.append("day")
+    return out
+
+
+@dataclass
+class IoUCounter:
+    intersection: float = 0.0
+    union: float = 0.0
+
+    def add(self, pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> None:
+        pred, target, valid = pred.bool(), target.bool(), valid.bool()
+        self.intersection += float((pred & target & valid).sum())
+        self.union += float(((pred | target) & valid).sum())
+
+    @property
+    def iou(self) -> float:
+        return self.intersection / self.union if self.union > 0 else float("nan")
+
+
+@dataclass
+class VehicleIoU:
+    """Accumulates every protocol, band and condition over a split."""
+
+    threshold: float = THRESHOLD
+    counters: dict[str, IoUCounter] = field(default_factory=dict)
+    _bands: dict[str, torch.Tensor] | None = None
+
+    def _counter(self, name: str) -> IoUCounter:
+        return self.counters.setdefault(name, IoUCounter())
+
+    def update(self, logits_200: torch.Tensor, target_200: torch.Tensor, valid_200: torch.Tensor,
+               conditions: list[list[str]] | None = None) -> None:
+        """logits/target/valid (B, 1, 200, 200); conditions per sample (see condition_of)."""
+        if self._bands is None or next(iter(self._bands.values())).device != logits_200.device:
+            self._bands = distance_band_masks(logits_200.device)
+        pred = torch.sigmoid(logits_200.float()) > self.threshold
+        target = target_200 > 0.5
+        valid = valid_200 > 0.5
+        all_target = target | ~valid  # ignored cells are exactly the visibility-1 vehicle cells
+        everything = torch.ones_like(valid)
+        for b in range(pred.shape[0]):
+            p, t, v, ta = pred[b, 0], target[b, 0], valid[b, 0], all_target[b, 0]
+            self._counter("vehicle").add(p, t, v)
+            self._counter("vehicle_all").add(p, ta, everything[b, 0])
+            for band, mask in self._bands.items():
+                self._counter(f"vehicle@{band}").add(p, t, v & mask)
+            for condition in (conditions[b] if conditions else []):
+                self._counter(f"vehicle@{condition}").add(p, t, v)
+
+    def merge_counts(self, other: dict[str, tuple[float, float]]) -> None:
+        """Add (intersection, union) sums from elsewhere (other ranks)."""
+        for name, (i, u) in other.items():
+            counter = self._counter(name)
+            counter.intersection += i
+            counter.union += u
+
+    def counts(self) -> dict[str, tuple[float, float]]:
+        return {name: (c.intersection, c.union) for name, c in self.counters.items()}
+
+    def results(self) -> dict[str, float]:
+        """Name -> IoU in percent (nan where the union is empty)."""
+        return {name: 100.0 * c.iou for name, c in sorted(self.counters.items())}
+
+
+def trivial_iou(target_200: np.ndarray, valid_200: np.ndarray, prediction: np.ndarray) -> float:
+    """IoU (percent) of a fixed prediction map against stacked targets (N, 200, 200): a baseline."""
+    pred = np.broadcast_to(prediction.astype(bool), target_200.shape)
+    t, v = target_200.astype(bool), valid_200.astype(bool)
+    union = ((pred | t) & v).sum()
+    return 100.0 * float((pred & t & v).sum()) / float(union) if union else float("nan")
