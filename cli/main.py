@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from cli.app import app
 from cli import inspect_cmd  # noqa: E402,F401
+from cli import synth_cmd  # noqa: E402,F401
 from cli import prepare_cmd  # noqa: E402,F401
+from cli import show_cmd  # noqa: E402,F401
 
 
 def main() -> None:
