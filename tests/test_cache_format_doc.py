@@ -1,0 +1,109 @@
+"""docs/cache-format.md stays true: its reading example runs against a real store (plain
+zarr-python, no car1 import) and its array table lists exactly the store's arrays."""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.conftest import REAL_VERSION
+
+DOC = Path(__file__).resolve().parents[1] / "docs" / "cache-format.md"
+EXAMPLE_PATH_LITERAL = '"prepared/val.zarr"'
+
+
+@pytest.fixture(scope="module")
+def small_store(real_dataroot, tmp_path_factory) -> Path:
+    from car1_data.prepare import PrepareOptions, prepare
+
+    out = tmp_path_factory.mktemp("cache_format_doc")
+    (summary,) = prepare(PrepareOptions(dataroot=str(real_dataroot), version=REAL_VERSION, split="val", out=str(out),
+                                        limit=4, radar_sweeps=1, workers=1, progress=False))
+    return Path(summary.path)
+
+
+def reading_example() -> str:
+    """The python block right after the ``<!-- reading-example -->`` marker."""
+    text = DOC.read_text()
+    match = re.search(r"<!-- reading-example -->\s*```python\n(.*?)```", text, re.S)
+    assert match, "docs/cache-format.md lost its <!-- reading-example --> python block"
+    return match.group(1)
+
+
+def documented_arrays() -> dict[str, tuple[str, str]]:
+    """{array name: (dtype, shape text)} from the rows of the doc's array table."""
+    rows = {}
+    for line in DOC.read_text().splitlines():
+        match = re.match(r"\|\s*`([a-z]+/[a-z0-9_]+)`\s*\|\s*(\w+)\s*\|\s*(\([^|]*\))\s*\|", line)
+        if match:
+            rows[match.group(1)] = (match.group(2), match.group(3))
+    return rows
+
+
+def test_reading_example_is_short_and_imports_no_car1():
+    code = reading_example()
+    lines = [ln for ln in code.splitlines() if ln.strip()]
+    assert 10 <= len(lines) <= 20
+    assert "car1" not in re.sub(r'attrs\["car1"\]', "", code), "the example must not need car1"
+    assert EXAMPLE_PATH_LITERAL in code
+
+
+def test_reading_example_runs_and_reads_the_right_things(small_store):
+    from car1_data.conventions import GRID_200, RADAR_POINT_COLUMNS
+    from car1_data.images import decode_jpeg
+    from car1_data.store import open_store
+
+    code = reading_example().replace(EXAMPLE_PATH_LITERAL, repr(str(small_store)))
+    namespace: dict = {}
+    exec(compile(code, str(DOC), "exec"), namespace)
+
+    group = open_store(small_store)
+    expected_token = bytes(group["sample/token"][0]).decode("ascii")
+    assert namespace["token"] == expected_token and re.fullmatch(r"[0-9a-f]{32}", namespace["token"])
+    image = namespace["image"]
+    assert image.shape == (562, 1000, 3) and image.dtype == np.uint8
+    cam = 1  # CAM_FRONT in the fixed camera order
+    assert np.array_equal(image, decode_jpeg(group["camera/jpeg"][0, cam, : group["camera/jpeg_size"][0, cam]]))
+    points = namespace["points"]
+    assert points.shape == (int(group["radar/count"][0]), len(RADAR_POINT_COLUMNS)) and len(points) > 100
+    assert namespace["column"] == {name: k for k, name in enumerate(RADAR_POINT_COLUMNS)}
+    assert np.array_equal(namespace["vehicle"], group["bev/vehicle_200"][0]) and namespace["vehicle"].any()
+    np.testing.assert_array_equal(namespace["x_centres"], GRID_200.cell_centers_x())
+
+
+def test_every_store_array_is_documented_and_vice_versa(small_store):
+    import zarr
+
+    from car1_data.store import read_car1_attrs, store_arrays
+
+    meta = read_car1_attrs(small_store)
+    specs = {s.name: s for s in store_arrays(meta["radar"]["capacity"], meta["boxes"]["capacity"], meta["jpeg_capacity"])}
+    group = zarr.open_group(str(small_store), mode="r")
+    in_store = {name for name, node in group.members(max_depth=None) if isinstance(node, zarr.Array)}
+    documented = documented_arrays()
+    assert set(documented) == set(specs), (
+        f"undocumented: {sorted(set(specs) - set(documented))}; documented but not in store_arrays: "
+        f"{sorted(set(documented) - set(specs))}")
+    assert in_store == set(specs)
+    for name, (dtype, shape) in documented.items():
+        assert dtype == specs[name].dtype, f"{name}: doc says {dtype}, store has {specs[name].dtype}"
+        dims = [d for d in shape.strip("()").split(",") if d.strip()]
+        assert len(dims) == 1 + len(specs[name].sample_shape), f"{name}: doc shape {shape}"
+        assert group[name].ndim == len(dims)
+
+
+def test_documented_attrs_exist(small_store):
+    from car1_data.store import read_car1_attrs
+
+    meta = read_car1_attrs(small_store)
+    text = DOC.read_text()
+    section = text.split('## Group attributes')[1].split("\n## ")[0]
+    documented = set()
+    for line in section.splitlines():
+        match = re.match(r"\|\s*(`[^|]*`)\s*\|", line)
+        if match:
+            documented.update(re.findall(r"`(\w+)`", match.group(1)))
+    assert documented == set(meta), f"attrs not documented: {sorted(set(meta) - documented)}; " \
+                                    f"documented but absent: {sorted(documented - set(meta))}"
