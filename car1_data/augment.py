@@ -1,0 +1,270 @@
+"""CaR1's augmentations as exact matrices: pure numpy, no I/O, no torch.
+
+Image augmentation (per camera): one 3x3 pixel transform ``A`` from the *stored* image's
+pixels to the network input's pixels (pixel centres at integer coordinates, as in
+``car1_data.images``). It composes, right to left:
+
+    stored -> original 1600x900 -> resized by s -> cropped -> flipped -> rotated about the crop centre
+
+The resize factor is relative to the original 1600x900 (as CaR1 states it), while the store
+holds images at its own scale, so the stored -> original step is the inverse of the store's
+resize. The image is warped once with ``A`` (one interpolation), and the network projects a
+camera-frame point with ``A @ K``.
+
+BEV augmentation (per sample): one 4x4 matrix ``M`` acting on ref,
+``M = translation · rotation_z · scale · flips``. It moves radar positions (``M``), radar
+velocities (the xy block of M's linear part: rotation, scale and flips, no translation),
+box footprints (targets re-rasterised from them with prepare's own rasteriser) and cameras
+(``cam_to_ego' = M · cam_to_ego``). A world transformed by ``M`` and seen by cameras moved by
+``M`` gives the very same images, so images need nothing from ``M``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from car1_data.conventions import (
+    IMAGE_HEIGHT,
+    IMAGE_WIDTH,
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    MIN_TARGET_VISIBILITY,
+    RADAR_FEATURE_VELOCITY_PAIRS,
+    RADAR_POINT_VELOCITY_PAIRS,
+    BevGrid,
+)
+from car1_data.errors import Car1InputError
+from car1_data.images import resize_matrix
+from car1_data.labels import rasterise_vehicle_labels
+
+# --------------------------------------------------------------------------- configuration
+
+
+@dataclass(frozen=True)
+class ImageAugConfig:
+    """Image augmentation ranges (CaR1's defaults). Sizes are (width, height) in pixels.
+
+    ``resize_range`` and ``eval_resize`` are factors of the original 1600x900 image; the
+    resized size is truncated to whole pixels as CaR1 does (``int(1600 * s)``).
+    ``eval_crop`` is (x0, y0, x1, y1) in the resized image.
+    """
+
+    final_size: tuple[int, int] = (800, 320)
+    resize_range: tuple[float, float] = (0.47, 0.625)
+    flip_probability: float = 0.5
+    rotation_degrees: float = 5.4
+    eval_resize: float = 0.5475
+    eval_crop: tuple[int, int, int, int] = (38, 172, 838, 492)
+
+    def validate(self) -> None:
+        lo, hi = self.resize_range
+        w, h = self.final_size
+        x0, y0, x1, y1 = self.eval_crop
+        checks = [
+            (w >= 1 and h >= 1, f"image final_size {self.final_size}: must be positive"),
+            (0 < lo <= hi, f"image resize_range {self.resize_range}: need 0 < low <= high"),
+            (0 <= self.flip_probability <= 1, f"image flip_probability {self.flip_probability}: must be in [0, 1]"),
+            (self.rotation_degrees >= 0, f"image rotation_degrees {self.rotation_degrees}: must be >= 0"),
+            (self.eval_resize > 0, f"image eval_resize {self.eval_resize}: must be > 0"),
+            ((x1 - x0, y1 - y0) == (w, h), f"image eval_crop {self.eval_crop}: must be final_size {self.final_size} wide and high"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise Car1InputError(message)
+
+
+@dataclass(frozen=True)
+class BevAugConfig:
+    """BEV augmentation ranges (CaR1's defaults): rotation about z, isotropic scale, flips of
+    x and of y, Gaussian translation (per-axis standard deviation, metres)."""
+
+    rotation_degrees: float = 45.0
+    scale_range: tuple[float, float] = (0.9, 1.1)
+    flip_x_probability: float = 0.5
+    flip_y_probability: float = 0.5
+    translation_std: tuple[float, float, float] = (0.5, 0.5, 0.5)
+
+    def validate(self) -> None:
+        lo, hi = self.scale_range
+        checks = [
+            (self.rotation_degrees >= 0, f"bev rotation_degrees {self.rotation_degrees}: must be >= 0"),
+            (0 < lo <= hi, f"bev scale_range {self.scale_range}: need 0 < low <= high"),
+            (0 <= self.flip_x_probability <= 1, f"bev flip_x_probability {self.flip_x_probability}: must be in [0, 1]"),
+            (0 <= self.flip_y_probability <= 1, f"bev flip_y_probability {self.flip_y_probability}: must be in [0, 1]"),
+            (len(self.translation_std) == 3 and min(self.translation_std) >= 0,
+             f"bev translation_std {self.translation_std}: three values >= 0"),
+        ]
+        for ok, message in checks:
+            if not ok:
+                raise Car1InputError(message)
+
+
+@dataclass(frozen=True)
+class ImageAugParams:
+    """One camera's drawn augmentation: resize factor of 1600x900, crop (x0, y0, x1, y1) in
+    the resized image, horizontal flip, rotation (radians) about the crop centre."""
+
+    resize: float
+    crop: tuple[int, int, int, int]
+    flip: bool
+    rotation: float
+
+
+@dataclass(frozen=True)
+class BevAugParams:
+    rotation: float  # radians about z
+    scale: float
+    flip_x: bool
+    flip_y: bool
+    translation: tuple[float, float, float]
+
+
+# --------------------------------------------------------------------------- image maths
+
+ORIGINAL_SIZE = (IMAGE_WIDTH, IMAGE_HEIGHT)
+
+
+def resized_size(resize: float, original_size: tuple[int, int] = ORIGINAL_SIZE) -> tuple[int, int]:
+    """(w, h) after resizing the original by ``resize``, truncated as CaR1 does."""
+    return int(original_size[0] * resize), int(original_size[1] * resize)
+
+
+def sample_image_augmentation(rng: np.random.Generator, config: ImageAugConfig) -> ImageAugParams:
+    """CaR1's training draw: resize, bottom-aligned crop to the final height, random
+    horizontal crop (left-aligned and padded on the right where the image is narrower),
+    flip, rotation."""
+    resize = float(rng.uniform(*config.resize_range))
+    w, h = resized_size(resize)
+    fw, fh = config.final_size
+    x0 = int(rng.uniform(0, max(0, w - fw)))
+    y0 = h - fh  # bottom-aligned: the sky at the top is what gets cut
+    flip = bool(rng.uniform() < config.flip_probability)
+    rotation = float(np.deg2rad(rng.uniform(-config.rotation_degrees, config.rotation_degrees)))
+    return ImageAugParams(resize, (x0, y0, x0 + fw, y0 + fh), flip, rotation)
+
+
+def eval_image_augmentation(config: ImageAugConfig) -> ImageAugParams:
+    return ImageAugParams(config.eval_resize, tuple(config.eval_crop), False, 0.0)
+
+
+def image_pixel_transform(params: ImageAugParams, stored_size: tuple[int, int],
+                          original_size: tuple[int, int] = ORIGINAL_SIZE) -> np.ndarray:
+    """A (3x3, float64): stored-image pixel -> network-input pixel, pixel centres at integers."""
+    stored_to_original = resize_matrix(stored_size, original_size)  # the inverse of the store's resize, exactly
+    original_to_resized = resize_matrix(original_size, resized_size(params.resize, original_size))
+    x0, y0, x1, y1 = params.crop
+    crop = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+    out_w, out_h = x1 - x0, y1 - y0
+    # with centres at integers the crop spans [-0.5, w - 0.5]: its mirror is u -> (w - 1) - u
+    flip = np.array([[-1.0, 0.0, out_w - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]) if params.flip else np.eye(3)
+    c, s = np.cos(params.rotation), np.sin(params.rotation)
+    cx, cy = 0.5 * (out_w - 1.0), 0.5 * (out_h - 1.0)
+    rotation = np.array([[c, -s, cx - c * cx + s * cy], [s, c, cy - s * cx - c * cy], [0.0, 0.0, 1.0]])
+    return rotation @ flip @ crop @ original_to_resized @ stored_to_original
+
+
+def warp_image(image: np.ndarray, A: np.ndarray, final_size: tuple[int, int]) -> np.ndarray:
+    """The network input: ``image`` warped by A in one bilinear pass; outside the image is
+    black (0), as CaR1's PIL crop pads. OpenCV's warp uses pixel centres at integers too."""
+    return cv2.warpAffine(image, np.ascontiguousarray(A[:2], dtype=np.float64), tuple(final_size),
+                          flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+_NORM_SCALE = tuple(1.0 / (255.0 * s) for s in IMAGENET_STD)
+_NORM_OFFSET = tuple(-m / s for m, s in zip(IMAGENET_MEAN, IMAGENET_STD))
+
+
+def normalise_bgr_into(image_bgr: np.ndarray, out: np.ndarray) -> None:
+    """Write an (H, W, 3) BGR uint8 image into ``out`` (3, H, W) float32 as ImageNet-normalised
+    RGB. One OpenCV pass per channel (about 6x faster than numpy's broadcast and transpose)."""
+    for c in range(3):
+        plane = cv2.extractChannel(image_bgr, 2 - c)  # RGB channel c is BGR channel 2 - c
+        cv2.addWeighted(plane, _NORM_SCALE[c], plane, 0.0, _NORM_OFFSET[c], dst=out[c], dtype=cv2.CV_32F)
+
+
+def denormalise_to_rgb(image: np.ndarray) -> np.ndarray:
+    """(3, H, W) normalised float -> (H, W, 3) RGB float in 0..255 (for tests and viewing)."""
+    mean = np.asarray(IMAGENET_MEAN)[:, None, None]
+    std = np.asarray(IMAGENET_STD)[:, None, None]
+    return ((np.asarray(image, dtype=np.float64) * std + mean) * 255.0).transpose(1, 2, 0)
+
+
+# --------------------------------------------------------------------------- BEV maths
+
+
+def sample_bev_augmentation(rng: np.random.Generator, config: BevAugConfig) -> BevAugParams:
+    rotation = float(np.deg2rad(rng.uniform(-config.rotation_degrees, config.rotation_degrees)))
+    scale = float(rng.uniform(*config.scale_range))
+    flip_x = bool(rng.uniform() < config.flip_x_probability)
+    flip_y = bool(rng.uniform() < config.flip_y_probability)
+    translation = tuple(float(v) for v in rng.normal(0.0, 1.0, 3) * np.asarray(config.translation_std))
+    return BevAugParams(rotation, scale, flip_x, flip_y, translation)
+
+
+def bev_transform(params: BevAugParams) -> np.ndarray:
+    """M (4x4, float64) = translation · rotation_z · scale · flips, acting on ref points."""
+    flips = np.diag([-1.0 if params.flip_x else 1.0, -1.0 if params.flip_y else 1.0, 1.0, 1.0])
+    scale = np.diag([params.scale, params.scale, params.scale, 1.0])
+    c, s = np.cos(params.rotation), np.sin(params.rotation)
+    rotation = np.eye(4)
+    rotation[:2, :2] = [[c, -s], [s, c]]
+    translation = np.eye(4)
+    translation[:3, 3] = params.translation
+    return translation @ rotation @ scale @ flips
+
+
+def check_bev_transform(M: np.ndarray) -> np.ndarray:
+    """M as float64 (4, 4); refuses one that mixes z into x/y (footprints are 2-D, so their
+    transform would not be exact) or is not affine."""
+    M = np.asarray(M, dtype=np.float64)
+    if M.shape != (4, 4) or np.any(M[3] != (0.0, 0.0, 0.0, 1.0)) or np.any(M[:2, 2] != 0.0) or np.any(M[2, :2] != 0.0):
+        raise ValueError("bev transform: need a 4x4 affine matrix that keeps z separate from x and y")
+    return M
+
+
+def transform_footprints(footprints: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """(N, 4, 2) xy footprints moved by M, float64 (identity returns the input values exactly)."""
+    fp = np.asarray(footprints, dtype=np.float64)
+    return fp @ M[:2, :2].T + M[:2, 3]
+
+
+def transform_radar(points: np.ndarray, features: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Radar point columns (n, 20) and features (n, 42) with positions moved by M and every
+    (vx, vy) pair of RADAR_POINT_VELOCITY_PAIRS / RADAR_FEATURE_VELOCITY_PAIRS mapped by M's
+    xy linear part. Other columns (rcs, dt, states) are left alone. Returns new float32 arrays."""
+    points64 = np.asarray(points, dtype=np.float64)
+    out_points = points64.copy()
+    out_points[:, :3] = points64[:, :3] @ M[:3, :3].T + M[:3, 3]
+    linear = M[:2, :2]
+    for ix, iy in RADAR_POINT_VELOCITY_PAIRS:
+        out_points[:, [ix, iy]] = points64[:, [ix, iy]] @ linear.T
+    features64 = np.asarray(features, dtype=np.float64)
+    out_features = features64.copy()
+    for ix, iy in RADAR_FEATURE_VELOCITY_PAIRS:
+        out_features[:, [ix, iy]] = features64[:, [ix, iy]] @ linear.T
+    return out_points.astype(np.float32), out_features.astype(np.float32)
+
+
+def transform_cameras(cam_to_ego: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) camera -> augmented ref: M · cam_to_ego."""
+    return M @ np.asarray(cam_to_ego, dtype=np.float64)
+
+
+def bev_labels(footprints: np.ndarray, visibility: np.ndarray, is_vehicle: np.ndarray,
+               grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
+    """(target, valid) float32 (size, size) from footprints already in the (augmented) frame.
+
+    target: vehicle cells (visibility >= 2); valid: 0 on cells that only barely visible
+    (token 1) vehicles cover, 1 elsewhere. Same rasteriser and cell-centre rule as prepare.
+    """
+    visibility_map, _target = rasterise_vehicle_labels(footprints, visibility, is_vehicle, grid)
+    return labels_from_visibility_map(visibility_map)
+
+
+def labels_from_visibility_map(visibility_map: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(target, valid) float32 from a stored or rasterised visibility map (0 = no vehicle)."""
+    target = (visibility_map >= MIN_TARGET_VISIBILITY).astype(np.float32)
+    valid = ((visibility_map == 0) | (visibility_map >= MIN_TARGET_VISIBILITY)).astype(np.float32)
+    return target, valid

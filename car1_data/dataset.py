@@ -1,0 +1,260 @@
+"""A torch Dataset over a prepared store: CaR1 training samples, augmented exactly.
+
+Memory: everything small (tokens, calibration, counts, box footprints, visibility, vehicle
+flags) is read once, when the dataset is made, into a few flat numpy arrays
+(``StoreTables``): no per-sample Python objects, so forked DataLoader workers share those
+pages and never copy them (refcount writes touch only the few array headers). The zarr group
+itself is opened lazily in each process (a handle opened before a fork is not reused).
+
+Per sample the store is read 3 times: the 6 JPEGs (one call, sliced to the longest),
+radar points and radar features (rows ``[:count]``); the stored label maps are read (2 more
+calls) only when the BEV transform is the identity, otherwise targets are re-rasterised from
+the footprints, which costs less than reading.
+
+Randomness: each sample draws from its own generator seeded by (seed, epoch, index), so the
+same seed, epoch and index give the same sample whichever worker (or how many) loads it.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+from torch.utils.data import Dataset
+
+from car1_data.augment import (
+    BevAugConfig,
+    ImageAugConfig,
+    ImageAugParams,
+    bev_labels,
+    bev_transform,
+    check_bev_transform,
+    eval_image_augmentation,
+    image_pixel_transform,
+    labels_from_visibility_map,
+    normalise_bgr_into,
+    sample_bev_augmentation,
+    sample_image_augmentation,
+    transform_cameras,
+    transform_footprints,
+    transform_radar,
+    warp_image,
+)
+from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, RADAR_POINT_COLUMNS, BevGrid
+from car1_data.errors import Car1InputError
+from car1_data.radar_pcd import RadarFilter, radar_filter_by_name, radar_keep_mask
+from car1_data.store import decode_token, open_store
+
+LABEL_GRIDS: tuple[BevGrid, ...] = (GRID_200, GRID_256)
+_COLUMN = {name: k for k, name in enumerate(RADAR_POINT_COLUMNS)}
+
+
+@dataclass(frozen=True)
+class StoreTables:
+    """The small per-sample arrays of a store, as flat numpy (indexed by store row).
+
+    Boxes are packed without padding: sample row r owns ``box_offsets[r]:box_offsets[r+1]``.
+    """
+
+    num_rows: int
+    valid_rows: np.ndarray  # int64 store rows with sample/valid == 1
+    tokens: np.ndarray  # (rows,) fixed-width bytes "S32"
+    intrinsics: np.ndarray  # (rows, 6, 3, 3) float64
+    cam_to_ego: np.ndarray  # (rows, 6, 4, 4) float64
+    image_size: np.ndarray  # (rows, 6, 2) int32 (w, h)
+    jpeg_size: np.ndarray  # (rows, 6) int32
+    radar_count: np.ndarray  # (rows,) int32
+    box_offsets: np.ndarray  # (rows + 1,) int64
+    footprints: np.ndarray  # (boxes, 4, 2) float32, as stored
+    visibility: np.ndarray  # (boxes,) uint8
+    is_vehicle: np.ndarray  # (boxes,) bool
+
+    @classmethod
+    def read(cls, group: Any) -> "StoreTables":
+        meta = group.attrs["car1"]
+        categories = list(meta["categories"])
+        vehicle_index = np.array([c in set(meta["vehicle_categories"]) for c in categories] + [False], dtype=bool)
+        box_count = np.asarray(group["boxes/count"][:], dtype=np.int64)
+        keep = np.arange(group["boxes/footprint"].shape[1])[None, :] < box_count[:, None]  # drop padding rows
+        category = np.asarray(group["boxes/category"][:])[keep]
+        tokens = np.asarray(group["sample/token"][:], dtype=np.uint8)
+        return cls(
+            num_rows=len(box_count),
+            valid_rows=np.flatnonzero(np.asarray(group["sample/valid"][:]) == 1).astype(np.int64),
+            tokens=np.array([decode_token(t) for t in tokens], dtype="S32"),
+            intrinsics=np.asarray(group["camera/intrinsics"][:], dtype=np.float64),
+            cam_to_ego=np.asarray(group["camera/cam_to_ego"][:], dtype=np.float64),
+            image_size=np.asarray(group["camera/image_size"][:], dtype=np.int32),
+            jpeg_size=np.asarray(group["camera/jpeg_size"][:], dtype=np.int32),
+            radar_count=np.asarray(group["radar/count"][:], dtype=np.int32),
+            box_offsets=np.concatenate([[0], np.cumsum(box_count)]).astype(np.int64),
+            footprints=np.asarray(group["boxes/footprint"][:], dtype=np.float32)[keep],
+            visibility=np.asarray(group["boxes/visibility"][:], dtype=np.uint8)[keep],
+            is_vehicle=vehicle_index[category],  # category -1 (padding) never survives `keep`
+        )
+
+    def nbytes(self) -> int:
+        return sum(getattr(self, f.name).nbytes for f in fields(self) if isinstance(getattr(self, f.name), np.ndarray))
+
+
+class Car1Dataset(Dataset):
+    """Samples of a prepared store as dicts of numpy arrays (``collate`` makes batches).
+
+    ``augment`` turns on CaR1's image and BEV augmentations (train); off, images get the
+    fixed eval resize and crop and M is the identity. ``radar_filter`` is ``"devkit"``
+    (CaR1's default) or ``"none"`` or a RadarFilter; ``max_radar_points`` caps the points
+    per sample (a random subset, drawn from the sample's generator). ``sample_indices``
+    restricts the dataset to these positions among the store's valid samples.
+
+    An index is a position (int) or an ``(epoch, position)`` pair; the loader's sampler sends
+    pairs so persistent workers see the current epoch without being told.
+    """
+
+    def __init__(self, store_path: str | Path, augment: bool = False, *, image_aug: ImageAugConfig = ImageAugConfig(),
+                 bev_aug: BevAugConfig = BevAugConfig(), radar_filter: str | RadarFilter = "devkit",
+                 max_radar_points: int | None = None, seed: int = 0, sample_indices: Sequence[int] | None = None):
+        self.store_path = str(store_path)
+        self.augment = bool(augment)
+        image_aug.validate()
+        bev_aug.validate()
+        self.image_aug = image_aug
+        self.bev_aug = bev_aug
+        if isinstance(radar_filter, str):
+            try:
+                radar_filter = radar_filter_by_name(radar_filter)
+            except ValueError as err:
+                raise Car1InputError(f"radar_filter: {err}") from None
+        self.radar_filter = radar_filter
+        if max_radar_points is not None and max_radar_points < 1:
+            raise Car1InputError(f"max_radar_points {max_radar_points}: must be at least 1 (or None for no cap)")
+        self.max_radar_points = max_radar_points
+        self.seed = int(seed)
+        self.epoch = 0
+        self.tables = StoreTables.read(open_store(self.store_path))
+        rows = self.tables.valid_rows
+        if sample_indices is not None:
+            positions = np.asarray(sample_indices, dtype=np.int64)
+            if positions.size and (positions.min() < 0 or positions.max() >= len(rows)):
+                raise Car1InputError(f"sample_indices: positions must be in 0..{len(rows) - 1} (the store's valid samples)")
+            rows = rows[positions]
+        self.rows = rows
+        self._group: Any = None
+        self._arrays: dict[str, Any] = {}
+        self._arrays_pid = -1
+
+    # ------------------------------------------------------------------ plumbing
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Epoch used for plain int indices (the loader passes (epoch, index) pairs instead)."""
+        self.epoch = int(epoch)
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["_group"], state["_arrays"], state["_arrays_pid"] = None, {}, -1  # zarr handles never cross processes
+        return state
+
+    def _array(self, name: str) -> Any:
+        """A zarr array of the store, opened once per process (each open reads metadata: ~ms)."""
+        if self._arrays_pid != os.getpid():
+            self._group = open_store(self.store_path)
+            self._arrays, self._arrays_pid = {}, os.getpid()
+        array = self._arrays.get(name)
+        if array is None:
+            array = self._arrays[name] = self._group[name]
+        return array
+
+    def rng(self, index: int, epoch: int) -> np.random.Generator:
+        """The sample's own generator: depends only on (seed, epoch, index)."""
+        return np.random.default_rng([self.seed, int(epoch), int(index)])
+
+    def token(self, index: int) -> str:
+        return self.tables.tokens[self.rows[index]].decode("ascii")
+
+    # ------------------------------------------------------------------ a sample
+
+    def __getitem__(self, key: int | tuple[int, int]) -> dict[str, Any]:
+        epoch, index = (key if isinstance(key, tuple) else (self.epoch, key))
+        if not 0 <= int(index) < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} samples")
+        rng = self.rng(index, epoch)
+        if self.augment:
+            # draw order is fixed (BEV, then cameras in CAMERA_ORDER): part of the seeding contract
+            M = bev_transform(sample_bev_augmentation(rng, self.bev_aug))
+            image_params = [sample_image_augmentation(rng, self.image_aug) for _ in CAMERA_ORDER]
+        else:
+            M = np.eye(4)
+            image_params = [eval_image_augmentation(self.image_aug)] * len(CAMERA_ORDER)
+        return self.load(int(index), M, image_params, rng)
+
+    def load(self, index: int, M: np.ndarray, image_params: Sequence[ImageAugParams],
+             rng: np.random.Generator | None = None) -> dict[str, Any]:
+        """Sample ``index`` under a given BEV transform M and per-camera image augmentations."""
+        M = check_bev_transform(M)
+        row = int(self.rows[index])
+        tables = self.tables
+        fw, fh = self.image_aug.final_size
+
+        # images: one read for all six, sliced to the longest JPEG of this sample
+        sizes = tables.jpeg_size[row]
+        blobs = self._array("camera/jpeg")[row, :, : int(sizes.max())]
+        images = np.empty((len(CAMERA_ORDER), 3, fh, fw), dtype=np.float32)
+        transforms = np.empty((len(CAMERA_ORDER), 3, 3), dtype=np.float64)
+        for cam, params in enumerate(image_params):
+            stored = cv2.imdecode(blobs[cam, : sizes[cam]], cv2.IMREAD_COLOR)
+            if stored is None:
+                raise Car1InputError(f"{self.store_path}: camera/jpeg row {row} camera {CAMERA_ORDER[cam]} cannot be decoded")
+            transforms[cam] = image_pixel_transform(params, (stored.shape[1], stored.shape[0]))
+            normalise_bgr_into(warp_image(stored, transforms[cam], (fw, fh)), images[cam])
+
+        points, features = self.radar(row, rng)
+        points, features = transform_radar(points, features, M)
+        sample: dict[str, Any] = {
+            "images": images,
+            "intrinsics": tables.intrinsics[row].astype(np.float32),
+            "image_transform": transforms.astype(np.float32),
+            "cam_to_ego": transform_cameras(tables.cam_to_ego[row], M).astype(np.float32),
+            "bev_transform": M.astype(np.float32),
+            "radar_points": points,
+            "radar_features": features,
+            "token": tables.tokens[row].decode("ascii"),
+        }
+        identity = np.array_equal(M, np.eye(4))
+        for grid in LABEL_GRIDS:
+            if identity:  # the stored maps are these labels exactly; reading is one call
+                target, valid = labels_from_visibility_map(np.asarray(self._array(f"bev/visibility_{grid.name}")[row]))
+            else:
+                target, valid = self.rasterise_labels(row, M, grid)
+            sample[f"target_{grid.name}"] = target[None]
+            sample[f"valid_{grid.name}"] = valid[None]
+        return sample
+
+    def radar(self, row: int, rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
+        """(points, features) of a store row after the radar filter and the point cap."""
+        count = int(self.tables.radar_count[row])
+        points = np.asarray(self._array("radar/points")[row, :count])
+        features = np.asarray(self._array("radar/features")[row, :count])
+        keep = radar_keep_mask(points[:, _COLUMN["invalid_state"]], points[:, _COLUMN["dyn_prop"]],
+                               points[:, _COLUMN["ambig_state"]], self.radar_filter)
+        points, features = points[keep], features[keep]
+        cap = self.max_radar_points
+        if cap is not None and len(points) > cap:
+            rng = rng if rng is not None else np.random.default_rng([self.seed, row])
+            chosen = np.sort(rng.choice(len(points), cap, replace=False))  # sorted: keeps sensor/sweep order
+            points, features = points[chosen], features[chosen]
+        return points, features
+
+    def boxes(self, row: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(footprints float32 (n, 4, 2) as stored, visibility, is_vehicle) of a store row."""
+        lo, hi = self.tables.box_offsets[row], self.tables.box_offsets[row + 1]
+        return self.tables.footprints[lo:hi], self.tables.visibility[lo:hi], self.tables.is_vehicle[lo:hi]
+
+    def rasterise_labels(self, row: int, M: np.ndarray, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
+        """(target, valid) of a store row on ``grid``, re-rasterised from footprints moved by M."""
+        footprints, visibility, is_vehicle = self.boxes(row)
+        return bev_labels(transform_footprints(footprints, M), visibility, is_vehicle, grid)

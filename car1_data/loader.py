@@ -1,0 +1,101 @@
+"""Batches and the DataLoader: collate to the network's batch contract, epoch-aware sampling,
+worker set-up.
+
+The sampler yields ``(epoch, index)`` pairs. Sampling runs in the main process, so
+``loader.set_epoch(e)`` reaches persistent workers through the indices they receive, and a
+sample's randomness (seeded by seed, epoch, index in the dataset) does not depend on which
+worker, or how many, load it. Shuffling and sharding are torch's DistributedSampler, with
+one replica when not distributed, seeded by (seed, epoch).
+"""
+from __future__ import annotations
+
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, DistributedSampler, Sampler
+
+from car1_data.dataset import LABEL_GRIDS, Car1Dataset
+from car1_data.errors import Car1InputError
+
+BATCH_KEYS_STACKED = ("images", "intrinsics", "image_transform", "cam_to_ego", "bev_transform") + tuple(
+    f"{kind}_{grid.name}" for grid in LABEL_GRIDS for kind in ("target", "valid")
+)
+
+
+def collate(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The batch contract: stacked tensors, radar concatenated with per-sample end offsets
+    (Pointcept's ``offset``: sample b owns rows offsets[b-1]:offsets[b]), tokens as a list."""
+    batch: dict[str, Any] = {key: torch.from_numpy(np.stack([s[key] for s in samples])) for key in BATCH_KEYS_STACKED}
+    batch["radar_points"] = torch.from_numpy(np.concatenate([s["radar_points"] for s in samples]))
+    batch["radar_features"] = torch.from_numpy(np.concatenate([s["radar_features"] for s in samples]))
+    batch["radar_offsets"] = torch.from_numpy(np.cumsum([len(s["radar_points"]) for s in samples]).astype(np.int64))
+    batch["token"] = [s["token"] for s in samples]
+    return batch
+
+
+class EpochSampler(Sampler):
+    """Wraps a DistributedSampler; yields (epoch, index) so workers know the epoch."""
+
+    def __init__(self, base: DistributedSampler):
+        self.base = base
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+        self.base.set_epoch(int(epoch))
+
+    def __iter__(self) -> Iterator[tuple[int, int]]:
+        epoch = self.epoch
+        for index in self.base:
+            yield (epoch, int(index))
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+
+def worker_init(worker_id: int) -> None:
+    """One process per core: OpenCV's and torch's own thread pools would oversubscribe.
+    No seeding here: every sample seeds itself from (seed, epoch, index)."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
+class Car1Loader(DataLoader):
+    """A DataLoader with ``set_epoch`` (reshuffles and re-seeds the augmentations)."""
+
+    def set_epoch(self, epoch: int) -> None:
+        self.sampler.set_epoch(epoch)
+
+
+def make_loader(dataset: Car1Dataset, batch_size: int, *, shuffle: bool = True, num_workers: int = 2,
+                seed: int | None = None, drop_last: bool = False, num_replicas: int | None = None,
+                rank: int | None = None, pin_memory: bool | None = None, persistent_workers: bool = True,
+                prefetch_factor: int = 2, multiprocessing_context: str | None = None) -> Car1Loader:
+    """A loader over ``dataset`` producing the batch contract of ``collate``.
+
+    Distributed: pass ``num_replicas`` and ``rank`` (or leave them None to take them from an
+    initialised torch.distributed process group, else one replica). ``seed`` defaults to the
+    dataset's seed; the shuffle order depends on (seed, epoch) only. ``pin_memory`` defaults
+    to CUDA being available.
+    """
+    if batch_size < 1:
+        raise Car1InputError(f"batch_size {batch_size}: must be at least 1")
+    if num_workers < 0:
+        raise Car1InputError(f"num_workers {num_workers}: must be >= 0")
+    if num_replicas is None:
+        distributed = torch.distributed.is_available() and torch.distributed.is_initialized()
+        num_replicas = torch.distributed.get_world_size() if distributed else 1
+        rank = torch.distributed.get_rank() if distributed and rank is None else (rank or 0)
+    rank = 0 if rank is None else rank
+    seed = dataset.seed if seed is None else int(seed)
+    base = DistributedSampler(dataset, num_replicas=num_replicas, rank=rank, shuffle=shuffle, seed=seed, drop_last=drop_last)
+    extra = {}
+    if num_workers > 0:
+        extra = dict(persistent_workers=persistent_workers, prefetch_factor=prefetch_factor,
+                     multiprocessing_context=multiprocessing_context)
+    return Car1Loader(dataset, batch_size=batch_size, sampler=EpochSampler(base), num_workers=num_workers,
+                      collate_fn=collate, pin_memory=torch.cuda.is_available() if pin_memory is None else pin_memory,
+                      drop_last=drop_last, worker_init_fn=worker_init, **extra)
