@@ -208,6 +208,7 @@ def render_sample(sample: StoredSample):
 
 def bev_pixel(figure, x: float, y: float) -> tuple[int, int]:
     """(column, row) in the saved PNG of the metric point (x, y) on the BEV panel."""
+    figure.bev_axes.apply_aspect()  # the position an equal-aspect imshow settles on when drawn
     px, py = figure.bev_axes.transData.transform((y, x))
     height = int(round(figure.get_figheight() * figure.dpi))
     return int(np.floor(px)), int(np.floor(height - py))
