@@ -1,0 +1,309 @@
+"""The dataset and loader on a store prepared from the real nuScenes slice (skipped without it):
+stored masks reproduced and permuted exactly, geometry consistent with image content,
+radar velocities rotated, seeding independent of workers, DistributedSampler, flat memory."""
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from car1_data.augment import ImageAugParams, denormalise_to_rgb, image_pixel_transform
+from car1_data.conventions import GRID_200, GRID_256, RADAR_FEATURE_NAMES, RADAR_POINT_COLUMNS
+from car1_data.dataset import Car1Dataset
+from car1_data.errors import Car1InputError
+from car1_data.images import decode_jpeg
+from car1_data.loader import collate, make_loader
+from car1_data.store import open_store
+
+STORE_SAMPLES = 10
+COL = {name: k for k, name in enumerate(RADAR_POINT_COLUMNS)}
+FEAT = {name: k for k, name in enumerate(RADAR_FEATURE_NAMES)}
+
+
+@pytest.fixture(scope="module")
+def store(real_dataroot, tmp_path_factory) -> Path:
+    from car1_data.prepare import PrepareOptions, prepare
+
+    out = tmp_path_factory.mktemp("loader_store")
+    prepare(PrepareOptions(dataroot=str(real_dataroot), version="v1.0-mini", split="val", out=str(out),
+                           radar_sweeps=1, limit=STORE_SAMPLES, workers=2, progress=False))
+    return out / "val.zarr"
+
+
+@pytest.fixture(scope="module")
+def group(store):
+    return open_store(store)
+
+
+def stored_visibility(group, row: int, grid) -> np.ndarray:
+    return np.asarray(group[f"bev/visibility_{grid.name}"][row])
+
+
+def expected_labels(visibility_map: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """From a stored visibility map, written out independently of augment.py."""
+    return (visibility_map >= 2).astype(np.float32), (visibility_map != 1).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- labels
+
+
+def test_identity_rasterisation_reproduces_stored_masks(store, group) -> None:
+    dataset = Car1Dataset(store)
+    seen_ignored = 0
+    for index in range(len(dataset)):
+        row = int(dataset.rows[index])
+        for grid in (GRID_200, GRID_256):
+            target, valid = dataset.rasterise_labels(row, np.eye(4), grid)
+            np.testing.assert_array_equal(target, np.asarray(group[f"bev/vehicle_{grid.name}"][row], dtype=np.float32))
+            np.testing.assert_array_equal(valid, expected_labels(stored_visibility(group, row, grid))[1])
+            seen_ignored += int((valid == 0).sum())
+        sample = dataset[index]  # eval: identity M, labels read from the store
+        np.testing.assert_array_equal(sample["target_200"][0], dataset.rasterise_labels(row, np.eye(4), GRID_200)[0])
+    assert seen_ignored > 0  # the slice has visibility-1 vehicles: the ignore mask is exercised
+
+
+def _quarter_turn(k: int) -> np.ndarray:
+    c, s = [1, 0, -1, 0][k % 4], [0, 1, 0, -1][k % 4]
+    return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=np.float64)
+
+
+SYMMETRIES = {
+    "rot90": _quarter_turn(1), "rot180": _quarter_turn(2), "rot270": _quarter_turn(3),
+    "flip_x": np.diag([-1.0, 1, 1, 1]), "flip_y": np.diag([1.0, -1, 1, 1]),
+    "rot90_flip_x": _quarter_turn(1) @ np.diag([-1.0, 1, 1, 1]),
+}
+
+
+@pytest.mark.parametrize("name", list(SYMMETRIES))
+def test_quarter_turns_and_flips_permute_stored_masks(store, group, name) -> None:
+    """Grid cell centres are symmetric about the ego (c_k = -c_{n-1-k}), so M maps cell
+    (i, j) onto another cell centre; the re-rasterised map is the stored one permuted."""
+    M = SYMMETRIES[name]
+    dataset = Car1Dataset(store)
+    for row in dataset.rows[:4]:
+        for grid in (GRID_200, GRID_256):
+            n = grid.size
+            i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+            # cell (i, j) has centre index coordinates (i - (n-1)/2, j - (n-1)/2); M maps them linearly
+            a, b = i - (n - 1) / 2, j - (n - 1) / 2
+            ni = (M[0, 0] * a + M[0, 1] * b + (n - 1) / 2).astype(int)
+            nj = (M[1, 0] * a + M[1, 1] * b + (n - 1) / 2).astype(int)
+            stored = stored_visibility(group, int(row), grid)
+            permuted = np.zeros_like(stored)
+            permuted[ni, nj] = stored[i, j]
+            target, valid = dataset.rasterise_labels(int(row), M, grid)
+            expected_target, expected_valid = expected_labels(permuted)
+            np.testing.assert_array_equal(target, expected_target)
+            np.testing.assert_array_equal(valid, expected_valid)
+            assert target.sum() > 0
+
+
+# --------------------------------------------------------------------------- geometry vs image content
+
+
+def _network_points(sample: dict, cam: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """3D points in the augmented ref, built by casting rays through integer network pixels
+    to random depths; returns (points (n, 3) in augmented ref, their network pixels (n, 2))."""
+    h, w = sample["images"].shape[-2:]
+    q = np.column_stack([rng.integers(0, w, 400), rng.integers(0, h, 400)]).astype(np.float64)
+    AK = sample["image_transform"][cam].astype(np.float64) @ sample["intrinsics"][cam].astype(np.float64)
+    rays = np.linalg.solve(AK, np.column_stack([q, np.ones(len(q))]).T).T
+    p_cam = rays / rays[:, 2:] * rng.uniform(2, 40, (len(q), 1))
+    p_ref = p_cam @ sample["cam_to_ego"][cam, :3, :3].astype(np.float64).T + sample["cam_to_ego"][cam, :3, 3]
+    return p_ref, q
+
+
+def _project(points_ref: np.ndarray, cam_to_ego: np.ndarray, K: np.ndarray) -> np.ndarray:
+    ego_to_cam = np.linalg.inv(cam_to_ego)
+    p_cam = points_ref @ ego_to_cam[:3, :3].T + ego_to_cam[:3, 3]
+    pix = p_cam @ K.T
+    return pix[:, :2] / pix[:, 2:]
+
+
+def _colour_error(dataset: Car1Dataset, group, sample: dict, index: int, cam: int, seed: int,
+                  K_for_stored: np.ndarray | None = None) -> float:
+    """Mean |colour| difference between the network image at the augmented projection of 3D
+    points and the stored image at their unaugmented projection."""
+    row = int(dataset.rows[index])
+    stored = decode_jpeg(group["camera/jpeg"][row, cam, : int(group["camera/jpeg_size"][row, cam])])
+    p_aug, q = _network_points(sample, cam, np.random.default_rng(seed))
+    # the net side: project with A·K and the augmented cam_to_ego (q by construction; checked)
+    AK = sample["image_transform"][cam].astype(np.float64) @ sample["intrinsics"][cam].astype(np.float64)
+    np.testing.assert_allclose(_project(p_aug, sample["cam_to_ego"][cam].astype(np.float64), AK), q, atol=2e-3)
+    # the unaugmented side: undo M, project with K and the stored cam_to_ego
+    M = sample["bev_transform"].astype(np.float64)
+    p_ref = (np.linalg.inv(M) @ np.column_stack([p_aug, np.ones(len(p_aug))]).T).T[:, :3]
+    K = dataset.tables.intrinsics[row, cam] if K_for_stored is None else K_for_stored
+    s = _project(p_ref, dataset.tables.cam_to_ego[row, cam], K).astype(np.float32)
+    inside = (s[:, 0] >= 0) & (s[:, 0] <= stored.shape[1] - 1) & (s[:, 1] >= 0) & (s[:, 1] <= stored.shape[0] - 1)
+    assert inside.sum() > 100
+    colour_stored = cv2.remap(stored, s[inside, None, 0], s[inside, None, 1], cv2.INTER_LINEAR)[:, 0].astype(np.float64)
+    net = denormalise_to_rgb(sample["images"][cam])
+    qi = q[inside].astype(int)
+    colour_net = net[qi[:, 1], qi[:, 0]]
+    return float(np.abs(colour_net - colour_stored).mean())
+
+
+def test_projection_with_AK_and_augmented_cameras_hits_the_same_colour(store, group) -> None:
+    dataset = Car1Dataset(store, augment=True, seed=11)
+    flips = set()
+    for epoch, index in ((0, 0), (1, 3), (2, 7)):
+        sample = dataset[(epoch, index)]
+        for cam in range(6):
+            flips.add(bool(sample["image_transform"][cam, 0, 0] < 0))
+            error = _colour_error(dataset, group, sample, index, cam, seed=epoch * 10 + cam)
+            assert error < 0.5, (epoch, index, cam, error)  # measured ~0.01: same bilinear sample
+    assert flips == {True, False}  # flipped and unflipped cameras both checked
+    # the check can fail: a principal point 3 px off (a half-pixel convention slip is ~0.5 px)
+    row = int(dataset.rows[0])
+    K_shifted = dataset.tables.intrinsics[row, 1].copy()
+    K_shifted[0, 2] += 3.0
+    wrong = _colour_error(dataset, group, dataset[(0, 0)], 0, 1, seed=0, K_for_stored=K_shifted)
+    assert wrong > 3.0, wrong
+
+
+def test_eval_image_is_the_fixed_resize_and_crop(store, group) -> None:
+    dataset = Car1Dataset(store, augment=False)
+    sample = dataset[2]
+    row = int(dataset.rows[2])
+    stored_size = tuple(int(v) for v in group["camera/image_size"][row, 0])
+    expected = image_pixel_transform(ImageAugParams(0.5475, (38, 172, 838, 492), False, 0.0), stored_size)
+    np.testing.assert_allclose(sample["image_transform"], np.broadcast_to(expected, (6, 3, 3)), atol=1e-6)
+    np.testing.assert_array_equal(sample["bev_transform"], np.eye(4, dtype=np.float32))
+    assert sample["images"].shape == (6, 3, 320, 800)
+
+
+# --------------------------------------------------------------------------- radar
+
+
+def test_radar_rows_transformed_with_M_velocities_included(store, group) -> None:
+    dataset = Car1Dataset(store, augment=True, seed=5, radar_filter="none")
+    for index in range(3):
+        sample = dataset[(0, index)]
+        row = int(dataset.rows[index])
+        count = int(group["radar/count"][row])
+        raw = np.asarray(group["radar/points"][row, :count], dtype=np.float64)
+        raw_features = np.asarray(group["radar/features"][row, :count], dtype=np.float64)
+        M = sample["bev_transform"].astype(np.float64)
+        points, features = sample["radar_points"], sample["radar_features"]
+        assert len(points) == count > 0
+        np.testing.assert_allclose(points[:, :3], raw[:, :3] @ M[:3, :3].T + M[:3, 3], atol=1e-3)
+        for a, b in ((COL["vx_comp"], COL["vy_comp"]), (COL["vx"], COL["vy"])):
+            np.testing.assert_allclose(points[:, [a, b]], raw[:, [a, b]] @ M[:2, :2].T, atol=1e-4)
+        np.testing.assert_allclose(features[:, [FEAT["vx_comp"], FEAT["vy_comp"]]],
+                                   raw_features[:, [FEAT["vx_comp"], FEAT["vy_comp"]]] @ M[:2, :2].T, atol=1e-4)
+        np.testing.assert_array_equal(features[:, FEAT["rcs"]], raw_features[:, FEAT["rcs"]])
+        np.testing.assert_array_equal(features[:, FEAT["vx_comp"]], points[:, COL["vx_comp"]])  # both copies agree
+        np.testing.assert_array_equal(features[:, FEAT["vy_comp"]], points[:, COL["vy_comp"]])
+        assert not np.allclose(M[:2, :2], np.eye(2))
+
+
+def test_radar_filter_and_point_cap(store, group) -> None:
+    unfiltered = Car1Dataset(store, radar_filter="none")
+    devkit = Car1Dataset(store)  # CaR1's default: the devkit's keep-lists
+    row = int(devkit.rows[0])
+    points_all, _ = unfiltered.radar(row, None)
+    points_kept, _ = devkit.radar(row, None)
+    expected = ((points_all[:, COL["invalid_state"]] == 0) & (points_all[:, COL["dyn_prop"]] <= 6)
+                & (points_all[:, COL["ambig_state"]] == 3))
+    np.testing.assert_array_equal(points_kept, points_all[expected])
+    assert 0 < len(points_kept) < len(points_all)
+    capped = Car1Dataset(store, radar_filter="none", max_radar_points=50)
+    points_capped, _ = capped.radar(row, np.random.default_rng(0))
+    assert len(points_capped) == 50 and np.isin(points_capped[:, 0], points_all[:, 0]).all()
+    with pytest.raises(Car1InputError, match="radar_filter"):
+        Car1Dataset(store, radar_filter="strict")
+
+
+# --------------------------------------------------------------------------- seeding, loader
+
+
+def _assert_batches_equal(first: list[dict], second: list[dict]) -> None:
+    assert len(first) == len(second) > 0
+    for a, b in zip(first, second):
+        assert a["token"] == b["token"]
+        for key, value in a.items():
+            if key != "token":
+                assert torch.equal(value, b[key]), key
+
+
+def test_same_seed_epoch_index_same_batches_with_0_and_2_workers(store) -> None:
+    dataset = Car1Dataset(store, augment=True, seed=7, sample_indices=range(6))
+    batches = {}
+    for workers in (0, 2):
+        loader = make_loader(dataset, batch_size=3, num_workers=workers, seed=7)
+        loader.set_epoch(1)
+        batches[workers] = list(loader)
+    _assert_batches_equal(batches[0], batches[2])
+    batch = batches[0][0]
+    assert batch["images"].shape == (3, 6, 3, 320, 800) and batch["images"].dtype == torch.float32
+    assert batch["radar_offsets"].dtype == torch.int64 and int(batch["radar_offsets"][-1]) == len(batch["radar_points"])
+    assert batch["target_256"].shape == (3, 1, 256, 256) and batch["cam_to_ego"].shape == (3, 6, 4, 4)
+    # and the epoch matters: another epoch, other augmentations
+    other = dataset[(2, 0)]
+    assert not np.array_equal(other["bev_transform"], dataset[(1, 0)]["bev_transform"])
+
+
+def test_distributed_sampler_shards_and_keeps_samples(store) -> None:
+    dataset = Car1Dataset(store, augment=True, seed=3, sample_indices=range(8))
+    single = make_loader(dataset, batch_size=2, num_workers=0, num_replicas=1, rank=0)
+    ranks = [make_loader(dataset, batch_size=2, num_workers=0, num_replicas=2, rank=r) for r in (0, 1)]
+    for loader in [single, *ranks]:
+        loader.set_epoch(4)
+    order = [key for key in single.sampler]
+    shards = [[key for key in loader.sampler] for loader in ranks]
+    assert sorted(order) == sorted(shards[0] + shards[1]) and not set(shards[0]) & set(shards[1])
+    assert all(epoch == 4 for epoch, _ in order)
+    # a rank's sample equals the same (epoch, index) loaded anywhere else
+    rank_batch = next(iter(ranks[1]))
+    _assert_batches_equal([rank_batch], [collate([dataset[key] for key in shards[1][:2]])])
+
+
+def test_left_out_samples_are_not_indexed(store, tmp_path) -> None:
+    import zarr
+
+    copy = tmp_path / "val.zarr"
+    shutil.copytree(store, copy)
+    valid = zarr.open_array(str(copy / "sample" / "valid"), mode="r+")
+    flags = np.asarray(valid[:])
+    flags[3] = 0
+    valid[:] = flags
+    full, partial = Car1Dataset(store), Car1Dataset(copy)
+    assert len(partial) == len(full) - 1
+    assert full.token(3) not in [partial.token(k) for k in range(len(partial))]
+    assert partial[3]["token"] == full.token(4)
+    with pytest.raises(Car1InputError, match="sample_indices"):
+        Car1Dataset(store, sample_indices=[len(full)])
+    with pytest.raises(Car1InputError, match="not a zarr store"):
+        Car1Dataset(tmp_path / "missing.zarr")
+
+
+def _worker_rss_mb() -> list[float]:
+    """Resident memory of this process's child processes (the loader's workers), MB."""
+    children = []
+    for task in Path(f"/proc/{os.getpid()}/task").iterdir():
+        children += (task / "children").read_text().split()
+    sizes = []
+    for pid in children:
+        status = Path(f"/proc/{pid}/status").read_text()
+        sizes.append(int(next(line for line in status.splitlines() if line.startswith("VmRSS")).split()[1]) / 1024)
+    return sizes
+
+
+def test_worker_memory_stays_flat_over_epochs(store) -> None:
+    dataset = Car1Dataset(store, augment=True, sample_indices=range(6))
+    loader = make_loader(dataset, batch_size=2, num_workers=2, persistent_workers=True)
+    rss = []
+    for epoch in range(5):
+        loader.set_epoch(epoch)
+        for _ in loader:
+            pass
+        rss.append(sum(_worker_rss_mb()))
+    assert rss[0] > 0
+    growth = rss[-1] - rss[1]  # after the first epoch's warm-up
+    assert growth < 20, rss  # measured: about +6 MB from epoch 1 to 4 (allocator settling), 2 workers
