@@ -35,7 +35,7 @@ class SynthConfig:
     objects_per_scene: int = 40
     version: str = "v1.0-trainval"
     val_scenes: int | None = None  # default: a quarter of the scenes (at least 1 when there are 2+)
-    workers: int = 1
+    workers: int = 2
     jpeg_quality: int = 90
 
     def validate(self) -> None:
@@ -163,7 +163,23 @@ def build_scene(index: int, config: SynthConfig, root: Path, progress: Callable[
         key_idx = [i - key_idx[0] for i in key_idx]
         radar_chains[ch] = (times, key_idx)
 
-    # Key frames: lidar and cameras, sample by sample.
+    radar_recs: dict[str, list[dict]] = {ch: [] for ch in RADAR_ORDER}
+
+    def radar_sweeps_of_sample(k: int) -> None:
+        """The sweeps that belong to sample k: those after key frame k-1 up to key frame k."""
+        for ch in RADAR_ORDER:
+            times, key_idx = radar_chains[ch]
+            first = key_idx[k - 1] + 1 if k else 0
+            for i in range(first, key_idx[k] + 1):
+                key = i == key_idx[k]
+                rec, _ = sd_record(ch, "samples" if key else "sweeps", "pcd", int(times[i]), k, key)
+                points, owner = radar.radar_sweep(scene, rig.radars[ch].sensor_to_ego, times[i] * 1e-6, rng)
+                if key:
+                    radar_hits[k] += np.bincount(owner[owner >= 0], minlength=n_obj)[:n_obj]
+                write_radar_pcd(root / rec["filename"], points)
+                radar_recs[ch].append(rec)
+
+    # Sample by sample: lidar and camera key frames, and the radar sweeps up to the key frame.
     for k in range(n_s):
         rec, pose = sd_record(REF_CHANNEL, "samples", "pcd.bin", int(sample_t[k]), k, True)
         pts, hits = lidar.lidar_sweep(scene, rig.lidar_to_ego, sample_t[k] * 1e-6, rng)
@@ -183,25 +199,13 @@ def build_scene(index: int, config: SynthConfig, root: Path, progress: Callable[
             ok, buf = cv2.imencode(".jpg", out.image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, config.jpeg_quality])
             buf.tofile(str(path))
             recs["sample_data"].append(rec)
+        radar_sweeps_of_sample(k)
         if progress is not None:
             progress()
 
     for ch in RADAR_ORDER:
-        times, key_idx = radar_chains[ch]
-        chain = []
-        k = 0
-        for i, t in enumerate(times):
-            while k < n_s - 1 and i > key_idx[k]:
-                k += 1
-            key = i == key_idx[k]
-            rec, _ = sd_record(ch, "samples" if key else "sweeps", "pcd", int(t), k, key)
-            points, owner = radar.radar_sweep(scene, rig.radars[ch].sensor_to_ego, t * 1e-6, rng)
-            if key:
-                radar_hits[k] += np.bincount(owner[owner >= 0], minlength=n_obj)[:n_obj]
-            write_radar_pcd(root / rec["filename"], points)
-            chain.append(rec)
-        tables.link_chain(chain)
-        recs["sample_data"].extend(chain)
+        tables.link_chain(radar_recs[ch])
+        recs["sample_data"].extend(radar_recs[ch])
     for ch in (REF_CHANNEL,) + CAMERA_ORDER:
         tables.link_chain([r for r in recs["sample_data"] if r["calibrated_sensor_token"] == calib[ch]])
 
@@ -282,7 +286,8 @@ def generate_world(out_dir: str | os.PathLike, config: SynthConfig, overwrite: b
         n_val = config.n_val
         splits = {"train": names[: len(names) - n_val], "val": names[len(names) - n_val:]}
         tables.write_tables(tmp / config.version, merged, splits)
-        marker = {"generator": "car1 synth", "config": asdict(config), "scenes": names, "splits": splits,
+        settings = {k: v for k, v in asdict(config).items() if k != "workers"}  # workers do not change the world
+        marker = {"generator": "car1 synth", "config": settings, "scenes": names, "splits": splits,
                   "samples": len(merged["sample"]), "annotations": len(merged["sample_annotation"])}
         tables.write_json(tmp / COMPLETE_MARKER, marker)
         if out.exists():

@@ -117,7 +117,7 @@ def attributes_for(category: str, moving: bool, rng) -> list[str]:
 # Body colours (RGB, 0-255), chosen to stay distinct from asphalt, pavement and grass.
 VEHICLE_COLOURS: tuple[tuple[int, int, int], ...] = (
     (235, 235, 232), (20, 20, 24), (190, 30, 30), (30, 60, 160), (215, 185, 40),
-    (40, 120, 60), (120, 20, 30), (200, 205, 215), (230, 110, 20), (60, 30, 90),
+    (40, 120, 60), (120, 20, 30), (40, 150, 160), (230, 110, 20), (60, 30, 90),
 )
 BUS_COLOURS = ((200, 40, 40), (240, 190, 30), (30, 90, 170), (235, 235, 230))
 PEDESTRIAN_COLOURS = ((200, 60, 60), (40, 70, 150), (230, 200, 60), (40, 140, 90), (20, 20, 20), (220, 120, 180))

@@ -27,8 +27,8 @@ FOV = ((10.0, 200.0), (45.0, 80.0), (60.0, 30.0))
 RANGE_SIGMA = 0.12
 AZIMUTH_SIGMA = np.radians(0.3)
 VEL_SIGMA = 0.1
-GHOSTS_PER_SWEEP = 6.0
-REFLECTOR_DETECT_P = 0.3
+GHOSTS_PER_SWEEP = 25.0
+REFLECTOR_DETECT_P = 0.65
 
 _INVALID_OBJ = ((0, 0.78), (4, 0.06), (11, 0.06), (9, 0.04), (16, 0.03), (7, 0.03))
 _INVALID_CLUTTER = ((0, 0.35), (4, 0.15), (11, 0.15), (9, 0.1), (16, 0.08), (7, 0.1), (15, 0.03), (3, 0.02), (10, 0.02))
@@ -133,7 +133,7 @@ def radar_sweep(scene: W.Scene, sensor_to_ego: np.ndarray, t: float, rng: np.ran
     # Ghosts: random positions in the field of view, mostly static.
     n_ghost = rng.poisson(GHOSTS_PER_SWEEP)
     g_az = rng.uniform(-np.radians(55), np.radians(55), n_ghost)
-    g_r = rng.uniform(3.0, 120.0, n_ghost)
+    g_r = rng.uniform(3.0, 180.0, n_ghost)
     ghosts = np.stack([g_r * np.cos(g_az), g_r * np.sin(g_az)], 1)
     g_v = np.where(rng.random((n_ghost, 1)) < 0.2, rng.normal(0.0, 4.0, (n_ghost, 2)), 0.0)
     local = np.concatenate([local, ghosts])

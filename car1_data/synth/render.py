@@ -35,7 +35,7 @@ _FACES = (
 )
 
 GROUND_OFFROAD, GROUND_ROAD, GROUND_PAVEMENT, GROUND_MARKING, GROUND_YELLOW = 0, 1, 2, 3, 4
-_GROUND_RGB = np.array([[96, 112, 72], [78, 78, 82], [150, 146, 138], [215, 215, 210], [205, 175, 60]], dtype=np.float32)
+_GROUND_RGB = np.array([[96, 112, 72], [78, 78, 82], [168, 156, 132], [215, 215, 210], [205, 175, 60]], dtype=np.float32)
 
 
 # ---------------------------------------------------------------------- ground raster
@@ -206,7 +206,7 @@ def render_camera(scene: W.Scene, raster: GroundRaster, cam: Camera, ego_to_glob
         corners_g = object_corners(centres, yaws, objs.size)
         corners_c = corners_g @ global_to_cam[:3, :3].T + global_to_cam[:3, 3]
         R_cg = cam_to_global[:3, :3]
-        amb, dif = (0.55, 0.5) if not scene.rain else (0.75, 0.25)
+        amb, dif = (0.62, 0.45) if not scene.rain else (0.8, 0.25)
         for k in range(n):
             cc = corners_c[k]
             if cc[:, 2].max() < NEAR or np.linalg.norm(cc.mean(0)) > MAX_RANGE:

@@ -421,7 +421,7 @@ def generate_scene(index: int, seed: int, n_samples: int, n_objects: int, forced
     objects = b.build()
 
     # Static radar clutter: building fronts behind the pavements, and street poles.
-    s_ref = np.arange(road.s[0] + 5, road.s[-1] - 5, 1.7)
+    s_ref = np.arange(road.s[0] + 5, road.s[-1] - 5, 1.2)
     refl = []
     for d_line in BUILDING_LINES:
         keep = rng.random(len(s_ref)) < 0.7
@@ -433,6 +433,12 @@ def generate_scene(index: int, seed: int, n_samples: int, n_objects: int, forced
     for d_pole in (PAVEMENTS[0][0] + 0.5, PAVEMENTS[1][1] - 0.5):
         x, y, _ = road.point(poles, d_pole)
         refl.append(np.stack([x, y, rng.normal(10.0, 3.0, len(poles))], 1))
+    # Trees, signs and fences scattered beyond the buildings.
+    n_scatter = int((road.s[-1] - road.s[0]) * 4.0)
+    ss = rng.uniform(road.s[0], road.s[-1], n_scatter)
+    dd = rng.choice([-1.0, 1.0], n_scatter) * rng.uniform(20.0, 120.0, n_scatter) + 2.0
+    x, y, _ = road.point(ss, dd)
+    refl.append(np.stack([x, y, rng.normal(3.0, 5.0, n_scatter)], 1))
     reflectors = np.concatenate(refl)
 
     u = rng.random()
