@@ -148,7 +148,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {
         "image": {"name": "efficientvit_b0", "fpn_channels": 32},
         "deformable": {"layers": 1, "heads": 2, "points": 2, "ffn_channels": 64},
-        "view": {"z_bins": 4, "lift_channels": 8, "out_channels": 32},
+        "view": {"z_bins": 4, "lift_channels": 8, "out_channels": 16},
         "ptv3": {
             "enc_channels": (8, 16, 16, 32, 32),
             "enc_heads": (1, 1, 2, 2, 4),
@@ -158,10 +158,10 @@ PRESETS: dict[str, dict[str, Any]] = {
             "dec_patch_size": (16, 16, 16, 16),
             "drop_path": 0.0,
         },
-        "radar_bev": {"pyramid_channels": (16, 24, 32), "neck_channels": 16, "kernel_size": 7, "out_channels": 32},
-        "fusion": {"channels": 32, "weight_hidden": 16, "se_reduction": 4},
-        "unet": {"channels": (32, 48, 64)},
-        "head": {"channels": 16, "aux_channels": 16},
+        "radar_bev": {"pyramid_channels": (8, 16, 24), "neck_channels": 8, "kernel_size": 7, "out_channels": 16},
+        "fusion": {"channels": 16, "weight_hidden": 8, "se_reduction": 4},
+        "unet": {"channels": (16, 24, 32)},
+        "head": {"channels": 8, "aux_channels": 8},
     },
 }
 

@@ -1,0 +1,164 @@
+"""Evaluate a checkpoint on a prepared store: the standard vehicle IoU protocol and more.
+
+IoU = sum of intersections / sum of unions over the whole split at threshold 0.5, batch
+size 1, visibility-1 vehicle cells ignored (SimpleBEV / BEVCar); also every vehicle
+("vehicle_all"), distance bands, day / night / rain, and sensor dropout (``drop``).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from car1_data.conventions import GRID_200, GRID_256
+from car1_data.errors import Car1InputError
+from car1_data.loader import make_loader
+from car1_data.store import decode_token, open_store
+
+from .car1 import CaR1, load_checkpoint
+from .metrics import VehicleIoU, condition_of
+from .train import check_store_grids, to_device
+
+DROPS = ("camera", "radar")
+
+
+def load_checkpoint_checked(path: str | Path, expect_preset: str | None = None) -> tuple[CaR1, dict[str, Any]]:
+    path = Path(path)
+    if not path.is_file():
+        raise Car1InputError(f"--checkpoint {path}: file not found")
+    try:
+        model, data = load_checkpoint(path)
+    except (KeyError, RuntimeError, ValueError, TypeError) as err:
+        raise Car1InputError(f"--checkpoint {path}: not a car1 checkpoint or built for another model ({str(err).splitlines()[0]})") from None
+    grids = data.get("grids")
+    for grid in (GRID_200, GRID_256):
+        if grids is not None and grids.get(grid.name, {}).get("resolution") != grid.resolution:
+            raise Car1InputError(f"--checkpoint {path}: trained for other BEV grids ({grids}); car1 uses {grid.describe()}")
+    trained_preset = data.get("train_config", {}).get("preset")
+    if expect_preset and trained_preset and trained_preset != expect_preset:
+        raise Car1InputError(f"--checkpoint {path}: a {trained_preset} checkpoint, not {expect_preset}; pass --preset {trained_preset}")
+    return model, data
+
+
+def sample_conditions(store_path: Path) -> dict[str, list[str]]:
+    """token -> its condition subsets, from the store's scene list."""
+    store = open_store(store_path)
+    scenes = store.attrs["car1"]["scenes"]
+    tokens = store["sample/token"][:]
+    scene_index = store["sample/scene"][:]
+    return {decode_token(t): condition_of(scenes[int(s)]["night"], scenes[int(s)]["rain"]) for t, s in zip(tokens, scene_index)}
+
+
+def modality_for_drop(model: CaR1, drop: str | None) -> str | None:
+    if drop is None:
+        return None
+    if drop not in DROPS:
+        raise Car1InputError(f"--drop {drop}: choose camera or radar")
+    keep = "radar" if drop == "camera" else "camera"
+    has = {"camera": model.camera is not None, "radar": model.radar is not None}
+    if not has[keep]:
+        raise Car1InputError(f"--drop {drop}: this {model.cfg.mode} model has no {keep} branch to fall back on")
+    return keep
+
+
+def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = None, workers: int = 2,
+             limit: int | None = None, device: str = "auto", expect_preset: str | None = None,
+             gallery: str | Path | None = None, gallery_count: int = 6, progress: bool = True,
+             radar_filter: str | None = None) -> dict[str, Any]:
+    store_path = Path(store_path)
+    check_store_grids(store_path)
+    model, data = load_checkpoint_checked(checkpoint, expect_preset)
+    dev = torch.device("cuda" if (device == "auto" and torch.cuda.is_available()) else ("cpu" if device == "auto" else device))
+    model.to(dev).eval()
+    modality = modality_for_drop(model, drop)
+    filter_name = radar_filter or data.get("train_config", {}).get("radar_filter", "devkit")
+    loader = make_loader(store_path, batch_size=1, workers=workers, augment=False, shuffle=False, seed=0,
+                         drop_last=False, radar_filter=filter_name, limit=limit)
+    conditions = sample_conditions(store_path)
+    metric = VehicleIoU()
+    shown: list[dict[str, np.ndarray]] = []
+    total = len(loader)
+    keep_every = max(1, total // max(1, gallery_count))
+    amp = torch.bfloat16 if dev.type == "cuda" else None
+    with torch.no_grad():
+        for k, batch in enumerate(tqdm(loader, desc="eval", unit="sample", disable=not progress, dynamic_ncols=True)):
+            batch = to_device(batch, dev)
+            with torch.autocast(dev.type, dtype=amp, enabled=amp is not None):
+                out = model(batch, modality=modality)
+            metric.update(out["logits_200"], batch["target_200"], batch["valid_200"],
+                          [conditions[t] for t in batch["token"]])
+            if gallery and k % keep_every == 0 and len(shown) < gallery_count:
+                shown.append({"prob": torch.sigmoid(out["logits_200"][0, 0].float()).cpu().numpy(),
+                              "target": batch["target_200"][0, 0].cpu().numpy(),
+                              "valid": batch["valid_200"][0, 0].cpu().numpy(), "token": batch["token"][0]})
+    results = {
+        "checkpoint": str(checkpoint),
+        "store": str(store_path),
+        "samples": total,
+        "drop": drop,
+        "preset": data.get("train_config", {}).get("preset"),
+        "mode": model.cfg.mode,
+        "threshold": metric.threshold,
+        "iou": metric.results(),
+        "counts": {k: {"intersection": i, "union": u} for k, (i, u) in metric.counts().items()},
+    }
+    if gallery and shown:
+        write_gallery(shown, Path(gallery), title=f"{results['preset']}/{results['mode']}" + (f", {drop} dropped" if drop else ""))
+        results["gallery"] = str(gallery)
+    return results
+
+
+def write_gallery(items: list[dict[str, Any]], path: Path, title: str) -> None:
+    """Prediction against ground truth per sample: forward up, left to the left."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    # imshow draws mask[i, j] with rows i (x, forward) upwards (origin lower) and columns j (y)
+    # along the horizontal axis, inverted so that +y (left) is on the left.
+    extent = (GRID_200.y_range[0], GRID_200.y_range[1], GRID_200.x_range[0], GRID_200.x_range[1])
+    fig, axes = plt.subplots(2, len(items), figsize=(3.2 * len(items), 6.6), squeeze=False)
+    for col, item in enumerate(items):
+        gt = np.ones((*GRID_200.shape, 3))
+        gt[item["target"] > 0.5] = (0.1, 0.5, 1.0)
+        gt[item["valid"] < 0.5] = (0.6, 0.6, 0.6)
+        axes[0, col].imshow(gt, origin="lower", extent=extent)
+        axes[1, col].imshow(item["prob"], origin="lower", extent=extent, vmin=0, vmax=1, cmap="magma")
+        axes[1, col].contour(GRID_200.cell_centers_y(), GRID_200.cell_centers_x(), item["target"], levels=[0.5],
+                             colors="cyan", linewidths=0.5)
+        axes[0, col].set_title(item["token"][:8], fontsize=8)
+        for row in range(2):
+            axes[row, col].invert_xaxis()
+            axes[row, col].plot(0, 0, marker="^", color="red", markersize=5)
+            axes[row, col].set_xlabel("y (m, left)")
+            axes[row, col].set_ylabel("x (m, forward)")
+    axes[0, 0].annotate("ground truth (grey: ignored)", (0, 1.12), xycoords="axes fraction", fontsize=9)
+    axes[1, 0].annotate("prediction (cyan: truth outline)", (0, 1.04), xycoords="axes fraction", fontsize=9)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def format_table(results: dict[str, Any]) -> str:
+    iou = results["iou"]
+    rows = [("vehicle (visibility >= 2, token-1 cells ignored)", iou.get("vehicle")),
+            ("vehicle, all visibilities", iou.get("vehicle_all"))]
+    rows += [(f"  distance {k.split('@')[1]}", v) for k, v in iou.items() if k.startswith("vehicle@") and k.endswith("m")]
+    rows += [(f"  {k.split('@')[1]}", v) for k, v in iou.items() if k.startswith("vehicle@") and not k.endswith("m")]
+    width = max(len(name) for name, _ in rows)
+    header = f"IoU on {results['samples']} samples of {results['store']}" + (f" ({results['drop']} dropped)" if results["drop"] else "")
+    lines = [header, "-" * len(header)]
+    lines += [f"{name:<{width}}  {value:6.2f}" if value == value else f"{name:<{width}}     n/a" for name, value in rows]
+    return "\n".join(lines)
+
+
+def save_results(results: dict[str, Any], path: str | Path) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(results, indent=2))

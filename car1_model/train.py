@@ -1,0 +1,332 @@
+"""Train CaR1 on prepared stores. Readable top to bottom, in the manner of nanoGPT's train.py.
+
+Single process:      car1 train --cache CACHE --preset tiny --out RUN
+Several GPUs:        torchrun --nproc-per-node 2 -m cli train --cache CACHE --out RUN
+                     (or: car1 train --nproc-per-node 2 ..., which launches torchrun itself)
+
+CACHE holds <train_split>.zarr and <val_split>.zarr from ``car1 prepare``. RUN receives
+last.pt / best.pt checkpoints, metrics.jsonl, curves.png and config.json — from rank 0 only.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import random
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
+
+from car1_data.conventions import GRID_200, GRID_256
+from car1_data.errors import Car1InputError
+from car1_data.loader import make_loader
+from car1_data.store import open_store
+
+from .car1 import CaR1, count_parameters
+from .config import config_from_dict, config_to_dict, preset
+from .losses import car1_loss
+from .metrics import VehicleIoU
+
+
+@dataclass
+class TrainConfig:
+    cache: str
+    out: str
+    preset: str = "full"
+    mode: str = "fusion"  # fusion | camera | radar
+    image_weights: str = "none"  # none | a local checkpoint file | timm (download, online only)
+    epochs: int = 40
+    batch_size: int = 2  # per process
+    effective_batch: int = 32  # batch_size * processes * accumulation
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    warmup_epochs: float = 1.0
+    grad_clip: float = 1.0
+    workers: int = 4
+    seed: int = 0
+    train_split: str = "train"
+    val_split: str = "val"
+    radar_filter: str = "devkit"
+    resume: bool = False
+    max_steps: int | None = None  # stop after this many optimiser steps (smoke runs, benchmarks)
+    limit_train: int | None = None  # use only the first N training samples
+    limit_val: int | None = None
+    amp: str = "auto"  # auto (bf16 on CUDA) | bf16 | off
+    device: str = "auto"
+    progress: bool = True
+
+
+# --------------------------------------------------------------------------- schedule
+
+
+def lr_factor(step: int, total_steps: int, warmup_steps: int) -> float:
+    """One cycle: linear warm-up from 0 to 1 over ``warmup_steps``, then cosine down to 0."""
+    if step < warmup_steps:
+        return (step + 1) / warmup_steps
+    progress = (step - warmup_steps) / max(1, total_steps - warmup_steps)
+    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def check_store_grids(path: Path) -> None:
+    """Refuse a store prepared with other grids than the ones this car1 uses."""
+    meta = open_store(path).attrs["car1"]
+    for grid in (GRID_200, GRID_256):
+        stored = meta.get("grids", {}).get(grid.name)
+        expect = grid.describe()
+        if not stored or any(stored.get(k) != expect[k] for k in ("size", "resolution", "x0", "y0")):
+            raise Car1InputError(f"{path}: prepared with BEV grid {stored} for '{grid.name}', car1 uses {expect}; prepare it again")
+
+
+def rng_state() -> dict[str, Any]:
+    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+
+
+def plot_curves(metrics_path: Path, png_path: Path) -> None:
+    """Loss parts and learning rate per step, val IoU per epoch."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in metrics_path.read_text().splitlines() if line.strip()]
+    steps = [r for r in rows if r["kind"] == "train"]
+    vals = [r for r in rows if r["kind"] == "val"]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    for part in ("total", "bce", "dice", "aux_bce"):
+        xs = [r["step"] for r in steps if part in r]
+        if xs:
+            axes[0].plot(xs, [r[part] for r in steps if part in r], label=part)
+    axes[0].set(xlabel="optimiser step", ylabel="loss", title="training loss")
+    axes[0].legend()
+    axes[1].plot([r["step"] for r in steps], [r["lr"] for r in steps])
+    axes[1].set(xlabel="optimiser step", ylabel="learning rate", title="schedule")
+    if vals:
+        axes[2].plot([r["epoch"] for r in vals], [r["vehicle"] for r in vals], marker="o", label="vehicle IoU")
+        axes[2].legend()
+    axes[2].set(xlabel="epoch", ylabel="IoU (%)", title="validation")
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=100)
+    plt.close(fig)
+
+
+@torch.no_grad()
+def validate(model: torch.nn.Module, loader, device: torch.device, amp_dtype, distributed: bool,
+             modality: str | None = None, progress: bool = False) -> dict[str, float]:
+    """IoU summed over the loader's samples (all ranks' sums added before dividing)."""
+    model.eval()
+    metric = VehicleIoU()
+    for batch in tqdm(loader, desc="val", unit="batch", disable=not progress, leave=False, dynamic_ncols=True):
+        batch = to_device(batch, device)
+        with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+            out = model(batch, modality=modality) if modality else model(batch)
+        metric.update(out["logits_200"], batch["target_200"], batch["valid_200"])
+    if distributed:
+        names = sorted(metric.counts())
+        sums = torch.tensor([metric.counts()[n] for n in names], dtype=torch.float64, device=device)
+        dist.all_reduce(sums)
+        metric = VehicleIoU()
+        metric.merge_counts({n: (float(i), float(u)) for n, (i, u) in zip(names, sums.tolist())})
+    model.train()
+    return metric.results()
+
+
+# --------------------------------------------------------------------------- training
+
+
+def train(cfg: TrainConfig) -> dict[str, Any]:
+    # ---- processes and devices
+    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    if cfg.device == "auto":
+        device_type = "cuda" if torch.cuda.is_available() else "cpu"
+    else:
+        device_type = cfg.device
+    if distributed:
+        dist.init_process_group(backend="nccl" if device_type == "cuda" else "gloo")
+        rank, world = dist.get_rank(), dist.get_world_size()
+        local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    else:
+        rank, world, local_rank = 0, 1, 0
+    device = torch.device(device_type, local_rank) if device_type == "cuda" else torch.device(device_type)
+    if device_type == "cuda":
+        torch.cuda.set_device(device)
+    master = rank == 0
+    amp_dtype = torch.bfloat16 if (cfg.amp == "bf16" or (cfg.amp == "auto" and device_type == "cuda")) else None
+
+    # ---- the run folder and its state
+    out = Path(cfg.out)
+    cache = Path(cfg.cache)
+    train_path, val_path = cache / f"{cfg.train_split}.zarr", cache / f"{cfg.val_split}.zarr"
+    for path in (train_path, val_path):
+        check_store_grids(path)
+    last_path = out / "last.pt"
+    checkpoint = None
+    if cfg.resume:
+        if not last_path.is_file():
+            raise Car1InputError(f"--resume: no checkpoint {last_path}; start without --resume")
+        checkpoint = torch.load(last_path, map_location="cpu", weights_only=False)
+        if checkpoint["train_config"]["preset"] != cfg.preset or checkpoint["train_config"]["mode"] != cfg.mode:
+            raise Car1InputError(
+                f"--resume: {last_path} is a {checkpoint['train_config']['preset']}/{checkpoint['train_config']['mode']} run, "
+                f"not {cfg.preset}/{cfg.mode}")
+    elif master and last_path.exists():
+        raise Car1InputError(f"--out {out}: holds a run already (last.pt); pass --resume to continue it or choose another folder")
+    if master:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
+
+    torch.manual_seed(cfg.seed)
+    random.seed(cfg.seed)
+    np.random.seed(cfg.seed)
+
+    # ---- data: each rank its share of the training set, re-shuffled each epoch
+    train_loader = make_loader(train_path, batch_size=cfg.batch_size, workers=cfg.workers, augment=True,
+                               shuffle=True, seed=cfg.seed, rank=rank, world_size=world, drop_last=True,
+                               radar_filter=cfg.radar_filter, limit=cfg.limit_train)
+    val_loader = make_loader(val_path, batch_size=1, workers=cfg.workers, augment=False, shuffle=False,
+                             seed=cfg.seed, rank=rank, world_size=world, drop_last=False,
+                             radar_filter=cfg.radar_filter, limit=cfg.limit_val)
+    per_step = cfg.batch_size * world
+    accumulation = max(1, round(cfg.effective_batch / per_step))
+    micro_per_epoch = len(train_loader)
+    if micro_per_epoch < accumulation:
+        raise Car1InputError(f"{train_path}: {micro_per_epoch * per_step} training samples per epoch, fewer than one "
+                             f"effective batch of {accumulation * per_step}; lower --effective-batch")
+    steps_per_epoch = micro_per_epoch // accumulation
+    total_steps = steps_per_epoch * cfg.epochs
+    if cfg.max_steps is not None:
+        total_steps = min(total_steps, cfg.max_steps)
+    warmup_steps = max(1, round(cfg.warmup_epochs * steps_per_epoch))
+
+    # ---- model, optimiser, schedule
+    model_cfg = preset(cfg.preset, mode=cfg.mode, image={"weights": cfg.image_weights})
+    if checkpoint is not None:
+        model_cfg = config_from_dict({**checkpoint["config"], "image": {**checkpoint["config"]["image"], "weights": "none"}})
+    model = CaR1(model_cfg).to(device)
+    if distributed and device_type == "cuda":
+        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, total_steps, warmup_steps))
+    step, epoch, micro_done, best_iou = 0, 0, 0, -1.0
+    first_step_tokens: list[str] = []  # what this rank trained on in its first step (tests: ranks differ)
+    if checkpoint is not None:
+        model.load_state_dict(checkpoint["model"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        scheduler.load_state_dict(checkpoint["scheduler"])
+        step, epoch, micro_done, best_iou = checkpoint["step"], checkpoint["epoch"], checkpoint["micro_done"], checkpoint["best_iou"]
+        set_rng_state(checkpoint["rng"][rank] if rank < len(checkpoint["rng"]) else checkpoint["rng"][0])
+    net = DistributedDataParallel(model, device_ids=[local_rank] if device_type == "cuda" else None) if distributed else model
+    if master:
+        print(f"car1 train: {cfg.preset}/{cfg.mode}, {count_parameters(model) / 1e6:.2f} M parameters, {world} process(es) on "
+              f"{device_type}, batch {cfg.batch_size} x {world} x {accumulation} accumulation = {per_step * accumulation}, "
+              f"{steps_per_epoch} steps/epoch, {total_steps} steps")
+
+    def save(name: str) -> None:
+        states = [None] * world
+        if distributed:
+            dist.all_gather_object(states, rng_state())
+        else:
+            states = [rng_state()]
+        if master:
+            payload = {"model": model.state_dict(), "config": config_to_dict(model.cfg), "train_config": asdict(cfg),
+                       "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "step": step,
+                       "epoch": epoch, "micro_done": micro_done, "best_iou": best_iou, "rng": states,
+                       "grids": {g.name: g.describe() for g in (GRID_200, GRID_256)}}
+            tmp = out / f".{name}.tmp"
+            torch.save(payload, tmp)
+            os.replace(tmp, out / name)  # a checkpoint on disk is always whole
+
+    log = open(out / "metrics.jsonl", "a") if master else None
+    bar = tqdm(total=total_steps, initial=step, desc="train", unit="step", disable=not (master and cfg.progress),
+               dynamic_ncols=True)
+
+    # ---- the loop
+    model.train()
+    while step < total_steps and epoch < cfg.epochs:
+        train_loader.set_epoch(epoch, skip=micro_done)
+        waited, samples = 0.0, 0
+        t_last = t_step = time.perf_counter()
+        for micro, batch in enumerate(train_loader, start=micro_done):
+            t_data = time.perf_counter()
+            waited += t_data - t_last
+            batch = to_device(batch, device)
+            boundary = (micro + 1) % accumulation == 0
+            sync = contextlib.nullcontext() if (boundary or not distributed) else net.no_sync()
+            with sync:
+                with torch.autocast(device_type, dtype=amp_dtype, enabled=amp_dtype is not None):
+                    outputs = net(batch)
+                losses = car1_loss(outputs, batch, model_cfg.loss)
+                (losses["total"] / accumulation).backward()
+            samples += len(batch["token"]) * world
+            if micro < accumulation and epoch == 0 and checkpoint is None:
+                first_step_tokens.extend(batch["token"])
+            micro_done = micro + 1
+            if boundary:
+                grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+                optimizer.step()
+                optimizer.zero_grad(set_to_none=True)
+                scheduler.step()
+                step += 1
+                now = time.perf_counter()
+                if master:
+                    row = {"kind": "train", "step": step, "epoch": epoch, "lr": scheduler.get_last_lr()[0],
+                           **{k: float(v) for k, v in losses.items()}, "grad_norm": float(grad_norm),
+                           "samples_per_s": samples / max(now - t_step, 1e-9),
+                           "data_wait_s": waited}
+                    log.write(json.dumps(row) + "\n")
+                    log.flush()
+                    bar.set_postfix(loss=f"{float(losses['total']):.3f}", lr=f"{row['lr']:.2e}")
+                    bar.update(1)
+                waited, samples, t_step = 0.0, 0, now
+                if step >= total_steps:
+                    break
+            t_last = time.perf_counter()
+        else:
+            epoch, micro_done = epoch + 1, 0
+        # ---- validation and checkpoints at each epoch end (and at the final step)
+        results = validate(net, val_loader, device, amp_dtype, distributed)
+        if master:
+            log.write(json.dumps({"kind": "val", "step": step, "epoch": epoch, **results}) + "\n")
+            log.flush()
+            tqdm.write(f"epoch {epoch}: val vehicle IoU {results.get('vehicle', float('nan')):.2f}")
+        improved = results.get("vehicle", -1.0) > best_iou
+        if improved:
+            best_iou = results["vehicle"]
+        save("last.pt")
+        if improved:
+            save("best.pt")
+        if master:
+            plot_curves(out / "metrics.jsonl", out / "curves.png")
+    bar.close()
+    if log:
+        log.close()
+    if distributed:
+        dist.barrier()
+        dist.destroy_process_group()
+    return {"step": step, "epoch": epoch, "best_iou": best_iou, "out": str(out), "rank": rank,
+            "first_step_tokens": first_step_tokens}

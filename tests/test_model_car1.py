@@ -1,0 +1,178 @@
+"""The assembled CaR1 network: shapes for both presets and all modes, gradients, determinism,
+losses with the ignore mask, checkpoints and backbone weight options."""
+from __future__ import annotations
+
+import pytest
+import timm
+import torch
+
+from car1_data.errors import Car1InputError
+from car1_model import build_car1, car1_loss, count_parameters, load_checkpoint, preset, save_checkpoint
+from car1_model.config import ImageBackboneConfig, config_from_dict, config_to_dict
+from car1_model.deformable_attention import MSDeformAttention
+from car1_model.image_backbone import create_backbone
+from car1_model.losses import masked_bce, masked_dice
+from car1_model.profiling import meta_model, split_forward
+from car1_model.synthetic import synthetic_batch
+
+IMAGE = (64, 160)
+FULL_PARAMETERS = 98_817_818  # docs/model.md lists the blocks
+
+
+def tiny(mode: str = "fusion", seed: int = 0):
+    torch.manual_seed(seed)
+    return build_car1("tiny", mode=mode)
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return synthetic_batch(2, IMAGE, [150, 0], seed=1)  # the second sample has no radar points
+
+
+@pytest.fixture(scope="module")
+def small_batch():
+    # The 256x256 BEV part costs the same at any image size; one sample halves it.
+    return synthetic_batch(1, (32, 96), 120, seed=2)
+
+
+@pytest.mark.parametrize("mode", ["fusion", "camera", "radar"])
+def test_tiny_output_shapes_every_mode(mode, batch):
+    model = tiny(mode).eval()
+    if mode == "camera":  # a camera-only model has no radar parts and reads no radar keys
+        assert model.radar is None
+        batch = {k: v for k, v in batch.items() if not k.startswith("radar")}
+    if mode == "radar":
+        assert model.camera is None
+        batch = {k: v for k, v in batch.items() if k.startswith("radar")}
+    with torch.no_grad():
+        out = model(batch)
+    assert out["logits_200"].shape == (2, 1, 200, 200)
+    assert out["aux_logits"].shape == (2, 1, 256, 256)
+    assert ("modality_weights" in out) == (mode == "fusion")
+    assert all(torch.isfinite(v).all() for v in out.values())
+    if mode == "fusion":
+        w = out["modality_weights"]
+        torch.testing.assert_close(w.sum(1), torch.ones_like(w[:, 0]))
+
+
+def test_fusion_model_runs_on_one_sensor_and_with_no_radar_at_all(batch):
+    model = tiny().eval()
+    empty = dict(batch, radar_points=torch.zeros(0, 3), radar_features=torch.zeros(0, 42), radar_offsets=torch.zeros(2, dtype=torch.long))
+    with torch.no_grad():
+        camera_only = model(batch, modality="camera")
+        radar_only = model(batch, modality="radar")
+        no_points = model(empty)
+    assert "modality_weights" not in camera_only and "modality_weights" not in radar_only
+    assert camera_only["logits_200"].shape == radar_only["logits_200"].shape == no_points["logits_200"].shape
+    assert not torch.allclose(camera_only["logits_200"], radar_only["logits_200"])
+    with pytest.raises(ValueError):
+        tiny("camera")(batch, modality="radar")
+
+
+def test_every_parameter_gets_a_gradient(batch):
+    model = tiny().train()
+    # Deformable attention starts with zero offset and attention-weight matrices, so the query
+    # (and the level embedding inside it) has exactly zero gradient at initialisation: perturb them.
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, MSDeformAttention):
+                m.sampling_offsets.weight.normal_(0, 0.01)
+                m.attention_weights.weight.normal_(0, 0.01)
+    loss = car1_loss(model(batch), batch)["total"]
+    loss.backward()
+    missing = [n for n, p in model.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0]
+    assert missing == []
+
+
+def test_same_seed_same_model_and_outputs_in_training(small_batch):
+    # Training mode exercises the random parts: PTv3's order shuffling (and drop path in full).
+    outs = []
+    for seed in (3, 3, 4):
+        model = tiny(seed=seed).train()
+        torch.manual_seed(100)
+        with torch.no_grad():
+            outs.append(model(small_batch)["logits_200"])
+    assert torch.equal(outs[0], outs[1])
+    assert not torch.allclose(outs[0], outs[2])
+
+
+def test_full_preset_shapes_and_parameter_count():
+    model = build_car1("full").eval()
+    assert count_parameters(model) == FULL_PARAMETERS
+    assert count_parameters(model.radar.ptv3) == 5_588_064
+    b = synthetic_batch(2, IMAGE, [300, 0], seed=2)
+    out = split_forward(model, meta_model(model), b)  # dense parts shape-only, PTv3 for real
+    assert out["logits_200"].shape == (2, 1, 200, 200)
+    assert out["aux_logits"].shape == (2, 1, 256, 256)
+    assert out["modality_weights"].shape == (2, 2, 256, 256)
+
+
+def test_bf16_autocast_forward_is_finite(small_batch):
+    model = tiny().eval()
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(small_batch)
+    assert out["logits_200"].shape == (1, 1, 200, 200) and torch.isfinite(out["logits_200"].float()).all()
+
+
+# --------------------------------------------------------------------------- losses
+
+
+def test_loss_ignores_masked_cells_and_rewards_the_truth(batch):
+    target, valid = batch["target_200"], batch["valid_200"]
+    logits = torch.randn_like(target)
+    changed = torch.where(valid > 0, logits, logits + 50.0)  # only ignored cells change
+    assert torch.equal(masked_bce(logits, target, valid), masked_bce(changed, target, valid))
+    assert torch.equal(masked_dice(logits, target, valid), masked_dice(changed, target, valid))
+    assert masked_bce(changed, target, torch.ones_like(valid)) != masked_bce(logits, target, torch.ones_like(valid))
+    perfect = {"logits_200": (target * 2 - 1) * 20, "aux_logits": (batch["target_256"] * 2 - 1) * 20}
+    wrong = {"logits_200": -perfect["logits_200"], "aux_logits": -perfect["aux_logits"]}
+    parts = car1_loss(perfect, batch)
+    assert float(parts["total"]) < 0.01 and float(car1_loss(wrong, batch)["total"]) > 10
+    torch.testing.assert_close(parts["total"], parts["bce"] + 0.4 * parts["aux_bce"] + parts["dice"])
+
+
+# --------------------------------------------------------------------------- config, checkpoints, weights
+
+
+def test_config_round_trips_and_rejects_unknown_fields():
+    cfg = preset("tiny", mode="radar")
+    assert config_from_dict(config_to_dict(cfg)) == cfg
+    with pytest.raises(ValueError):
+        preset("tiny", image={"nmae": "x"})
+    with pytest.raises(ValueError):
+        preset("tiny", mode="lidar")
+
+
+def test_checkpoint_round_trip(tmp_path, small_batch):
+    model = tiny().eval()
+    save_checkpoint(model, tmp_path / "m.pt", step=7)
+    loaded, extra = load_checkpoint(tmp_path / "m.pt")
+    loaded.eval()
+    assert extra["step"] == 7 and loaded.cfg.mode == "fusion"
+    with torch.no_grad():
+        assert torch.equal(model(small_batch)["logits_200"], loaded(small_batch)["logits_200"])
+
+
+def test_backbone_loads_a_local_checkpoint_file(tmp_path):
+    torch.manual_seed(5)
+    plain = timm.create_model("efficientvit_b0", pretrained=False)
+    torch.save(plain.state_dict(), tmp_path / "b0.pth")
+    loaded = create_backbone(ImageBackboneConfig(name="efficientvit_b0", weights=str(tmp_path / "b0.pth")))
+    random = create_backbone(ImageBackboneConfig(name="efficientvit_b0", weights="none"))
+    first_conv = plain.state_dict()["stem.in_conv.conv.weight"]
+    got = [p for n, p in loaded.named_parameters() if n.endswith("in_conv.conv.weight")][0]
+    assert torch.equal(got, first_conv)
+    assert not torch.equal([p for n, p in random.named_parameters() if n.endswith("in_conv.conv.weight")][0], first_conv)
+
+
+def test_backbone_weight_errors_are_clear(tmp_path, monkeypatch):
+    with pytest.raises(Car1InputError, match="not found"):
+        create_backbone(ImageBackboneConfig(name="efficientvit_b0", weights=str(tmp_path / "missing.pth")))
+    import huggingface_hub.constants
+
+    # Force huggingface_hub offline so this test is quick (and the same) with or without network.
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "empty-cache"))
+    monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(tmp_path / "empty-cache"))
+    with pytest.raises(Car1InputError, match="offline"):
+        create_backbone(ImageBackboneConfig(name="efficientvit_b0", weights="timm"))
