@@ -6,10 +6,10 @@ flags) is read once, when the dataset is made, into a few flat numpy arrays
 pages and never copy them (refcount writes touch only the few array headers). The zarr group
 itself is opened lazily in each process (a handle opened before a fork is not reused).
 
-Per sample the store is read 3 times: the 6 JPEGs (one call, sliced to the longest),
-radar points and radar features (rows ``[:count]``); the stored label maps are read (2 more
-calls) only when the BEV transform is the identity, otherwise targets are re-rasterised from
-the footprints, which costs less than reading.
+Per sample the store is read twice: the 6 JPEGs (one call, sliced to the longest) and the
+radar points (rows ``[:count]``; features are encoded from them, as prepare stored them);
+the stored label maps are read (2 more calls) only when the BEV transform is the identity,
+otherwise targets are re-rasterised from the footprints held in memory.
 
 Randomness: each sample draws from its own generator seeded by (seed, epoch, index), so the
 same seed, epoch and index give the same sample whichever worker (or how many) loads it.
@@ -45,6 +45,7 @@ from car1_data.augment import (
 )
 from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, RADAR_POINT_COLUMNS, BevGrid
 from car1_data.errors import Car1InputError
+from car1_data.radar_accumulate import encode_radar_features
 from car1_data.radar_pcd import RadarFilter, radar_filter_by_name, radar_keep_mask
 from car1_data.store import decode_token, open_store
 
@@ -235,19 +236,21 @@ class Car1Dataset(Dataset):
         return sample
 
     def radar(self, row: int, rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
-        """(points, features) of a store row after the radar filter and the point cap."""
+        """(points, features) of a store row after the radar filter and the point cap.
+
+        Features are encoded from the kept points with prepare's own ``encode_radar_features``
+        (the stored radar/features are exactly that; tests check it): cheaper than a second
+        zarr call per sample."""
         count = int(self.tables.radar_count[row])
         points = np.asarray(self._array("radar/points")[row, :count])
-        features = np.asarray(self._array("radar/features")[row, :count])
         keep = radar_keep_mask(points[:, _COLUMN["invalid_state"]], points[:, _COLUMN["dyn_prop"]],
                                points[:, _COLUMN["ambig_state"]], self.radar_filter)
-        points, features = points[keep], features[keep]
+        points = points[keep]
         cap = self.max_radar_points
         if cap is not None and len(points) > cap:
             rng = rng if rng is not None else np.random.default_rng([self.seed, row])
-            chosen = np.sort(rng.choice(len(points), cap, replace=False))  # sorted: keeps sensor/sweep order
-            points, features = points[chosen], features[chosen]
-        return points, features
+            points = points[np.sort(rng.choice(len(points), cap, replace=False))]  # sorted: keeps sensor/sweep order
+        return points, encode_radar_features(points)
 
     def boxes(self, row: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(footprints float32 (n, 4, 2) as stored, visibility, is_vehicle) of a store row."""

@@ -207,7 +207,10 @@ def test_radar_filter_and_point_cap(store, group) -> None:
     unfiltered = Car1Dataset(store, radar_filter="none")
     devkit = Car1Dataset(store)  # CaR1's default: the devkit's keep-lists
     row = int(devkit.rows[0])
-    points_all, _ = unfiltered.radar(row, None)
+    points_all, features_all = unfiltered.radar(row, None)
+    count = int(group["radar/count"][row])
+    np.testing.assert_array_equal(points_all, np.asarray(group["radar/points"][row, :count]))
+    np.testing.assert_array_equal(features_all, np.asarray(group["radar/features"][row, :count]))  # encoded = stored
     points_kept, _ = devkit.radar(row, None)
     expected = ((points_all[:, COL["invalid_state"]] == 0) & (points_all[:, COL["dyn_prop"]] <= 6)
                 & (points_all[:, COL["ambig_state"]] == 3))
