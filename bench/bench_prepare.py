@@ -1,0 +1,369 @@
+"""``car1 prepare`` against a straightforward nuscenes-devkit implementation of the same
+outputs, one worker each, on the same samples in one run; and bytes on disk per sample
+against the dataroot's.
+
+The baseline (``devkit_prepare``) is what one writes with the devkit at hand:
+``RadarPointCloud.from_file_multisweep`` per radar (filters disabled) moved from LIDAR_TOP into
+ref, velocities rotated by hand; ``nusc.get_box`` moved into ref; full-size JPEG decode +
+``cv2.resize`` + encode; labels by testing cell centres in each vehicle footprint's bounding
+box with matplotlib's point-in-polygon. It writes the same arrays, whole shards at a time as
+car1 does, so the ratio compares the per-sample work.
+
+Run: ``.venv/bin/python -m bench.bench_prepare``; results go to docs/benchmarks.md.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from bench.report import machine_line, write_section
+from car1_data.conventions import (
+    CAMERA_ORDER,
+    MIN_TARGET_VISIBILITY,
+    RADAR_FEATURE_NAMES,
+    RADAR_ORDER,
+    RADAR_POINT_COLUMNS,
+    VEHICLE_CATEGORY_PREFIX,
+    radar_capacity,
+)
+from car1_data.prepare import PrepareOptions, directory_bytes, prepare
+from car1_data.store import GRIDS_STORED, create_store, encode_token, store_arrays
+
+REPO = Path(__file__).resolve().parents[1]
+REAL_DATAROOT = (REPO / ".." / "shared" / "nuscenes-real").resolve()
+REAL_VERSION = "v1.0-mini"
+REAL_SAMPLES = 40
+SYNTH_SWEEPS = 7
+IMAGE_SIZE = (1000, 562)  # car1's --image-scale 0.625
+JPEG_QUALITY = 95
+SHARD = 32
+# devkit radar matrix rows (file field order) -> car1 point columns
+DEVKIT_FIELDS = ("x", "y", "z", "dyn_prop", "id", "rcs", "vx", "vy", "vx_comp", "vy_comp", "is_quality_valid",
+                 "ambig_state", "x_rms", "y_rms", "invalid_state", "pdh0", "vx_rms", "vy_rms")
+
+
+# --------------------------------------------------------------------------- the devkit baseline
+
+
+def _transform(rotation, translation) -> np.ndarray:
+    from pyquaternion import Quaternion
+
+    T = np.eye(4)
+    T[:3, :3] = Quaternion(rotation).rotation_matrix
+    T[:3, 3] = translation
+    return T
+
+
+def _baseline_features(points: np.ndarray) -> np.ndarray:
+    col = {n: k for k, n in enumerate(RADAR_POINT_COLUMNS)}
+    eye = lambda n, v: np.eye(n, dtype=np.float32)[np.clip(v.astype(int), 0, n - 1)]  # noqa: E731
+    pdh0 = points[:, col["pdh0"]].astype(int)
+    return np.concatenate([
+        points[:, [col["rcs"], col["vx_comp"], col["vy_comp"], col["dt"]]],
+        eye(8, points[:, col["dyn_prop"]]), eye(5, points[:, col["ambig_state"]]), eye(18, points[:, col["invalid_state"]]),
+        (pdh0[:, None] > np.arange(7)[None, :]).astype(np.float32),
+    ], axis=1).astype(np.float32)
+
+
+def devkit_sample(nusc, sample: dict, sweeps: int, categories: list[str], scenes: list[str], caps: dict) -> dict:
+    from matplotlib.path import Path as PolygonPath
+    from nuscenes.utils.data_classes import RadarPointCloud
+    from pyquaternion import Quaternion
+
+    row = {}
+    lidar = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+    lidar_cs = nusc.get("calibrated_sensor", lidar["calibrated_sensor_token"])
+    ego = nusc.get("ego_pose", lidar["ego_pose_token"])
+    ego_to_global = _transform(ego["rotation"], ego["translation"])
+    global_to_ego = np.linalg.inv(ego_to_global)
+    row["sample/token"] = encode_token(sample["token"])
+    row["sample/timestamp"] = lidar["timestamp"]
+    row["sample/scene"] = scenes.index(nusc.get("scene", sample["scene_token"])["name"])
+    row["sample/ego_to_global"] = ego_to_global
+    row["sample/valid"] = 1
+
+    jpeg = np.zeros((6, caps["jpeg"]), np.uint8)
+    sizes, intr, cam_to_ego, stamps = [], [], [], []
+    sx, sy = IMAGE_SIZE[0] / 1600, IMAGE_SIZE[1] / 900
+    S = np.array([[sx, 0, (sx - 1) / 2], [0, sy, (sy - 1) / 2], [0, 0, 1]])
+    for k, channel in enumerate(CAMERA_ORDER):
+        sd = nusc.get("sample_data", sample["data"][channel])
+        image = cv2.imread(os.path.join(nusc.dataroot, sd["filename"]), cv2.IMREAD_COLOR)
+        image = cv2.resize(image, IMAGE_SIZE, interpolation=cv2.INTER_AREA)
+        blob = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])[1].ravel()
+        jpeg[k, : len(blob)] = blob
+        sizes.append(len(blob))
+        cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        cam_ego = nusc.get("ego_pose", sd["ego_pose_token"])
+        intr.append(S @ np.array(cs["camera_intrinsic"]))
+        cam_to_ego.append(global_to_ego @ _transform(cam_ego["rotation"], cam_ego["translation"])
+                          @ _transform(cs["rotation"], cs["translation"]))
+        stamps.append(sd["timestamp"])
+    row.update({"camera/jpeg": jpeg, "camera/jpeg_size": sizes, "camera/image_size": [IMAGE_SIZE] * 6,
+                "camera/intrinsics": np.stack(intr), "camera/cam_to_ego": np.stack(cam_to_ego), "camera/timestamp": stamps})
+
+    lidar_to_ego = _transform(lidar_cs["rotation"], lidar_cs["translation"])
+    blocks, used = [], []
+    for s, channel in enumerate(RADAR_ORDER):
+        pc, times = RadarPointCloud.from_file_multisweep(nusc, sample, channel, "LIDAR_TOP", nsweeps=sweeps, min_distance=1.0)
+        pts = pc.points
+        n = pts.shape[1]
+        xyz = (lidar_to_ego[:3, :3] @ pts[:3] + lidar_to_ego[:3, 3:4]).T
+        # the devkit leaves velocities in the sensor frame: rotate them by the radar's sensor_to_ref
+        sd = nusc.get("sample_data", sample["data"][channel])
+        radar_to_ego = _transform(nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])["rotation"], [0, 0, 0])
+        R = (global_to_ego @ _transform(nusc.get("ego_pose", sd["ego_pose_token"])["rotation"], [0, 0, 0]) @ radar_to_ego)[:3, :3]
+        field = {name: pts[k] for k, name in enumerate(DEVKIT_FIELDS)}
+        out = np.zeros((n, len(RADAR_POINT_COLUMNS)))
+        col = {name: k for k, name in enumerate(RADAR_POINT_COLUMNS)}
+        out[:, :3] = xyz
+        for vx, vy in (("vx_comp", "vy_comp"), ("vx", "vy")):
+            v = R @ np.stack([field[vx], field[vy], np.zeros(n)])
+            out[:, col[vx]], out[:, col[vy]] = v[0], v[1]
+        dt = times[0]
+        out[:, 0] += out[:, col["vx_comp"]] * dt
+        out[:, 1] += out[:, col["vy_comp"]] * dt
+        out[:, col["dt"]] = dt
+        for name in ("rcs", "dyn_prop", "ambig_state", "invalid_state", "pdh0", "is_quality_valid",
+                     "x_rms", "y_rms", "vx_rms", "vy_rms"):
+            out[:, col[name]] = field[name]
+        out[:, col["sensor"]] = s
+        # sweep index: the devkit does not say; recover it from the distinct time lags
+        out[:, col["sweep"]] = np.searchsorted(np.unique(dt), dt)
+        blocks.append(out.astype(np.float32))
+        used.append(len(np.unique(dt)))
+    points = np.concatenate(blocks)
+    padded = np.zeros((caps["radar"], len(RADAR_POINT_COLUMNS)), np.float32)
+    padded[: len(points)] = points
+    features = np.zeros((caps["radar"], len(RADAR_FEATURE_NAMES)), np.float32)
+    features[: len(points)] = _baseline_features(points)
+    row.update({"radar/points": padded, "radar/features": features, "radar/count": len(points), "radar/sweeps": used})
+
+    boxes = []
+    for token in sample["anns"]:
+        ann = nusc.get("sample_annotation", token)
+        box = nusc.get_box(token)
+        box.translate(-np.array(ego["translation"]))
+        box.rotate(Quaternion(ego["rotation"]).inverse)
+        boxes.append((box, ann))
+    B = caps["boxes"]
+    center, size, yaw = np.zeros((B, 3)), np.zeros((B, 3)), np.zeros(B)
+    footprint, cat = np.zeros((B, 4, 2)), np.full(B, -1)
+    vis, lidar_pts, radar_pts = np.zeros(B), np.zeros(B), np.zeros(B)
+    for k, (box, ann) in enumerate(boxes):
+        center[k], size[k], yaw[k] = box.center, box.wlh, box.orientation.yaw_pitch_roll[0]
+        footprint[k] = box.bottom_corners()[:2].T
+        cat[k] = categories.index(ann["category_name"])
+        vis[k], lidar_pts[k], radar_pts[k] = int(ann["visibility_token"]), ann["num_lidar_pts"], ann["num_radar_pts"]
+    row.update({"boxes/center": center, "boxes/size": size, "boxes/yaw": yaw, "boxes/footprint": footprint,
+                "boxes/category": cat, "boxes/visibility": vis, "boxes/num_lidar_pts": lidar_pts,
+                "boxes/num_radar_pts": radar_pts, "boxes/count": len(boxes)})
+    for grid in GRIDS_STORED:
+        X, Y = grid.cell_centers()
+        visibility = np.zeros(grid.shape, np.uint8)
+        for box, ann in boxes:
+            if not ann["category_name"].startswith(VEHICLE_CATEGORY_PREFIX):
+                continue
+            corners = box.bottom_corners()[:2].T
+            inside_bbox = ((X >= corners[:, 0].min()) & (X <= corners[:, 0].max())
+                           & (Y >= corners[:, 1].min()) & (Y <= corners[:, 1].max()))
+            cells = np.nonzero(inside_bbox)
+            if len(cells[0]) == 0:
+                continue
+            hit = PolygonPath(corners).contains_points(np.stack([X[cells], Y[cells]], axis=1))
+            v = int(ann["visibility_token"])
+            visibility[cells[0][hit], cells[1][hit]] = np.maximum(visibility[cells[0][hit], cells[1][hit]], v)
+        row[f"bev/visibility_{grid.name}"] = visibility
+        row[f"bev/vehicle_{grid.name}"] = (visibility >= MIN_TARGET_VISIBILITY).astype(np.uint8)
+    return row
+
+
+def devkit_prepare(dataroot: Path, version: str, split: str, limit: int | None, sweeps: int, out: Path) -> dict:
+    """The baseline end to end: open the devkit, every sample's arrays, whole-shard writes."""
+    import zarr
+    from nuscenes.nuscenes import NuScenes
+    from nuscenes.utils.data_classes import RadarPointCloud
+    from nuscenes.utils.splits import create_splits_scenes
+
+    started = time.perf_counter()
+    cv2.setNumThreads(1)
+    RadarPointCloud.disable_filters()
+    nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+    opened = time.perf_counter()
+    if split == "all":
+        scene_names = [s["name"] for s in nusc.scene]
+    else:
+        import json
+
+        splits_file = Path(dataroot) / version / "splits.json"
+        table = json.loads(splits_file.read_text()) if splits_file.is_file() else create_splits_scenes()
+        scene_names = list(table[split])
+    scenes = [s for s in nusc.scene if s["name"] in scene_names]
+    samples = []
+    for scene in scenes:
+        token = scene["first_sample_token"]
+        while token:
+            samples.append(nusc.get("sample", token))
+            token = samples[-1]["next"]
+    samples = samples[:limit] if limit else samples
+    categories = sorted({nusc.get("sample_annotation", a)["category_name"] for s in samples for a in s["anns"]})
+    caps = {"radar": radar_capacity(sweeps), "boxes": max(32, -(-max(len(s["anns"]) for s in samples) // 32) * 32),
+            "jpeg": -(-(IMAGE_SIZE[0] * IMAGE_SIZE[1] * 3 // 2) // 4096) * 4096}
+    specs = store_arrays(caps["radar"], caps["boxes"], caps["jpeg"])
+    path = out / f"{split}.zarr"
+    create_store(path, len(samples), specs, SHARD, {"baseline": True})
+    group = zarr.open_group(str(path), mode="r+")
+    names = [s["name"] for s in scenes]
+    for start in range(0, len(samples), SHARD):
+        chunk = samples[start : start + SHARD]
+        rows = [devkit_sample(nusc, s, sweeps, categories, names, caps) for s in chunk]
+        for spec in specs:
+            group[spec.name][start : start + len(chunk)] = np.stack([np.asarray(r[spec.name], dtype=spec.dtype) for r in rows])
+    return {"samples": len(samples), "seconds": time.perf_counter() - started, "open_seconds": opened - started}
+
+
+# --------------------------------------------------------------------------- car1 and the comparison
+
+
+def car1_prepare(dataroot: Path, version: str, split: str, limit: int | None, sweeps: int, out: Path,
+                 missing_sweeps: str = "fail") -> dict:
+    started = time.perf_counter()
+    (summary,) = prepare(PrepareOptions(dataroot=str(dataroot), version=version, split=split, out=str(out), limit=limit,
+                                        radar_sweeps=sweeps, missing_sweeps=missing_sweeps, workers=1, progress=False))
+    return {"samples": summary.samples, "seconds": time.perf_counter() - started, "bytes": summary.bytes_on_disk,
+            "path": summary.path}
+
+
+def dataroot_bytes_per_sample(store_path: str, dataroot: Path, version: str, sweeps: int) -> float:
+    """Bytes of the files a sample reads: 6 key-frame JPEGs and up to ``sweeps`` PCDs per radar
+    that exist on disk (the samples of the store, by token)."""
+    import zarr
+    from nuscenes.nuscenes import NuScenes
+
+    from car1_data.store import decode_token
+
+    nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+    tokens = [decode_token(t) for t in zarr.open_group(store_path, mode="r")["sample/token"][:]]
+    total = 0
+    for token in tokens:
+        sample = nusc.get("sample", token)
+        for channel in CAMERA_ORDER:
+            total += os.path.getsize(os.path.join(str(dataroot), nusc.get("sample_data", sample["data"][channel])["filename"]))
+        for channel in RADAR_ORDER:
+            sd = nusc.get("sample_data", sample["data"][channel])
+            for _ in range(sweeps):
+                file = os.path.join(str(dataroot), sd["filename"])
+                if os.path.exists(file):
+                    total += os.path.getsize(file)
+                if not sd["prev"]:
+                    break
+                sd = nusc.get("sample_data", sd["prev"])
+    return total / len(tokens)
+
+
+def image_seconds_per_sample(dataroot: Path, version: str, split: str, limit: int | None) -> float:
+    """car1's own image work alone (decode, resize, encode of the 6 cameras) per sample."""
+    from car1_data.images import encode_jpeg, load_resized
+    from car1_data.nuscenes_index import build_index
+
+    index = build_index(dataroot, version, split, radar_sweeps=1, limit=limit, progress=False)
+    started = time.perf_counter()
+    for sample in index.samples:
+        for cam in sample.cameras:
+            encode_jpeg(load_resized(cam.path, IMAGE_SIZE, (cam.width, cam.height)), JPEG_QUALITY)
+    return (time.perf_counter() - started) / len(index)
+
+
+def warm_file_cache(dataroot: Path) -> None:
+    """Read every file once so neither contender pays for the first disk read."""
+    for folder, _dirs, files in os.walk(dataroot):
+        for f in files:
+            with open(os.path.join(folder, f), "rb") as handle:
+                while handle.read(1 << 22):
+                    pass
+
+
+def compare(name: str, dataroot: Path, version: str, split: str, limit: int | None, sweeps: int,
+            missing_sweeps: str, work: Path) -> dict:
+    warm_file_cache(dataroot)
+    base = devkit_prepare(dataroot, version, split, limit, sweeps, work / f"{name}-devkit")
+    ours = car1_prepare(dataroot, version, split, limit, sweeps, work / f"{name}-car1", missing_sweeps)
+    assert base["samples"] == ours["samples"], (base, ours)
+    devkit_bytes = directory_bytes(Path(work / f"{name}-devkit" / f"{split}.zarr"))
+    return {
+        "name": name, "samples": ours["samples"], "sweeps": sweeps,
+        "car1_rate": ours["samples"] / ours["seconds"], "devkit_rate": base["samples"] / base["seconds"],
+        "devkit_open": base["open_seconds"],
+        "store_per_sample": ours["bytes"] / ours["samples"], "devkit_store_per_sample": devkit_bytes / base["samples"],
+        "dataroot_per_sample": dataroot_bytes_per_sample(ours["path"], dataroot, version, sweeps),
+        "image_seconds": image_seconds_per_sample(dataroot, version, split, limit),
+    }
+
+
+def make_synthetic_world(out: Path) -> Path | None:
+    command = [str(Path(sys.executable).parent / "car1"), "synth", "--out", str(out), "--scenes", "2", "--samples", "6",
+               "--val-scenes", "1"]
+    try:
+        done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    return out if done.returncode == 0 else None
+
+
+def main() -> None:
+    work = Path(tempfile.mkdtemp(prefix="car1-bench-prepare-"))
+    results, notes = [], []
+    try:
+        results.append(compare("nuscenes-real (v1.0-mini val, key frames only)", REAL_DATAROOT, REAL_VERSION, "val",
+                               REAL_SAMPLES, 1, "fail", work))
+        world = make_synthetic_world(work / "synth")
+        if world is None:
+            notes.append("synthetic world: `car1 synth` unavailable or failed; not measured.")
+        else:
+            results.append(compare(f"synthetic world (car1 synth, 2 scenes x 6 samples, {SYNTH_SWEEPS} sweeps)", world,
+                                   "v1.0-trainval", "all", None, SYNTH_SWEEPS, "fail", work))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    lines = [
+        "## car1 prepare vs a straightforward nuscenes-devkit implementation",
+        "",
+        f"`bench/bench_prepare.py`: one worker each, the same samples, one run, files pre-read into the page cache; "
+        f"both end to end (devkit opened, every array computed, whole shards written with the same zarr layout). "
+        f"Baseline: `RadarPointCloud.from_file_multisweep` (filters disabled) + velocities rotated by hand, `nusc.get_box` "
+        f"moved into ref, full-size `cv2.imread` + `cv2.resize` + encode, labels by matplotlib point-in-polygon over each "
+        f"vehicle footprint's bounding box. {machine_line()}.",
+        "",
+        "| data | samples | sweeps | car1 samples/s/worker | devkit samples/s/worker | speed-up | car1 image work share | car1 store MB/sample | dataroot MB/sample | store / dataroot |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in results:
+        lines.append(
+            f"| {r['name']} | {r['samples']} | {r['sweeps']} | {r['car1_rate']:.2f} | {r['devkit_rate']:.2f} | "
+            f"{r['car1_rate'] / r['devkit_rate']:.2f}x | {r['image_seconds'] * r['car1_rate']:.0%} | {r['store_per_sample'] / 1e6:.3f} | {r['dataroot_per_sample'] / 1e6:.3f} | "
+            f"{r['store_per_sample'] / r['dataroot_per_sample']:.2f} |")
+    lines.append("")
+    lines.append("Image work share: the part of car1's time per sample spent decoding, resizing and re-encoding the 6 "
+                 "camera images (timed alone, same samples). At --image-scale 0.625 no reduced-size JPEG decoding "
+                 "applies (it needs a scale <= 1/2), so car1 and the baseline do the same full-size decode and resize; "
+                 "where that share is large the speed-up cannot be. Dataroot bytes per sample: the 6 key-frame JPEGs "
+                 "(1600x900) plus the radar PCDs a sample reads (up to `sweeps` per radar that exist on disk); the store "
+                 "holds 1000x562 q95 JPEGs (zero-padded, zstd level 1), radar, boxes, labels and calibration. "
+                 "Devkit open time (included in both): "
+                 + ", ".join(f"{r['devkit_open']:.1f} s ({r['name'].split(' ')[0]})" for r in results) + ". "
+                 "Both contenders ran one after the other on a machine shared with other jobs; compare the ratio, "
+                 "not the absolute rates.")
+    lines.extend(notes)
+    write_section("prepare", "\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
