@@ -153,7 +153,8 @@ def test_devkit_projected_boxes_coincide_with_rendered_objects(synth_world, synt
                 mask = _object_mask(img, hull)
                 ious.append(_iou(mask, hull > 0))
                 ys, xs = np.nonzero(mask)
-                edges.append(np.abs(np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]) - [x, y, x + w, y + h]).max())
+                edges.append(np.abs(np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]) - [x, y, x + w, y + h]).max()
+                             if len(xs) else 10**6)
                 shifted.append(_iou(mask, np.roll(hull, 8, axis=1) > 0))
                 checked += 1
                 if checked >= 10:
