@@ -97,6 +97,8 @@ def create_store(path: Path, num_samples: int, specs: tuple[ArraySpec, ...], sam
             compressors=compressors,
             filters=None,
             fill_value=0,
+            # every shard gets a file, even an all-zero one: a lost shard is then always detectable
+            config={"write_empty_chunks": True},
             attributes={"unit": spec.unit, "description": spec.description},
         )
     group.attrs["car1"] = attrs
