@@ -19,6 +19,16 @@ IMAGE = (64, 160)
 FULL_PARAMETERS = 98_817_818  # docs/model.md lists the blocks
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """The machine's two cores are shared with other work: one intra-op thread avoids the
+    oversubscription that made these CPU-heavy tests 10-20x slower."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 def tiny(mode: str = "fusion", seed: int = 0):
     torch.manual_seed(seed)
     return build_car1("tiny", mode=mode)
