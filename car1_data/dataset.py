@@ -1,7 +1,8 @@
 """A torch Dataset over a prepared store: CaR1 training samples, augmented exactly.
 
 Memory: everything small (tokens, calibration, counts, box footprints, visibility, vehicle
-flags) is read once, when the dataset is made, into a few flat numpy arrays
+flags) is read once, when the dataset is made (shards decoded directly: zarr's per-chunk
+cost would take minutes on trainval), into a few flat numpy arrays
 (``StoreTables``): no per-sample Python objects, so forked DataLoader workers share those
 pages and never copy them (refcount writes touch only the few array headers). The zarr group
 itself is opened lazily in each process (a handle opened before a fork is not reused).
@@ -53,6 +54,65 @@ LABEL_GRIDS: tuple[BevGrid, ...] = (GRID_200, GRID_256)
 _COLUMN = {name: k for k, name in enumerate(RADAR_POINT_COLUMNS)}
 
 
+def read_whole_array(store_path: str | Path, name: str, array: Any) -> np.ndarray:
+    """All of a store array, decoding its shards directly when they have the layout prepare
+    writes (sharded, one sample per inner chunk, bytes-zstd-crc32c, index at the end);
+    zarr otherwise. zarr-python spends ~0.5-1 ms per inner chunk, i.e. minutes for the
+    small arrays of a trainval store; this reads each shard file once and decodes its chunks
+    in a loop (checksums verified)."""
+    try:
+        return _read_shards(Path(store_path) / name, array)
+    except _LayoutNotHandled:
+        return np.asarray(array[:])
+
+
+class _LayoutNotHandled(Exception):
+    pass
+
+
+def _read_shards(path: Path, array: Any) -> np.ndarray:
+    import google_crc32c
+    from numcodecs import Zstd
+    from zarr.codecs import BytesCodec, Crc32cCodec, ShardingCodec, ZstdCodec
+
+    meta = array.metadata
+    shape = tuple(meta.shape)
+    codecs = tuple(getattr(meta, "codecs", ()))
+    if len(codecs) != 1 or not isinstance(codecs[0], ShardingCodec) or not shape:
+        raise _LayoutNotHandled
+    sharding = codecs[0]
+    inner = tuple(type(c) for c in sharding.codecs)
+    shard_shape = tuple(meta.chunk_grid.chunk_shape)
+    if (inner != (BytesCodec, ZstdCodec, Crc32cCodec) or tuple(type(c) for c in sharding.index_codecs) != (BytesCodec, Crc32cCodec)
+            or sharding.index_location.value != "end" or tuple(sharding.chunk_shape) != (1, *shape[1:])
+            or shard_shape[1:] != shape[1:] or getattr(meta.chunk_key_encoding, "separator", None) != "/"
+            or np.dtype(meta.dtype.to_native_dtype()).byteorder == ">"):
+        raise _LayoutNotHandled
+    dtype = np.dtype(meta.dtype.to_native_dtype())
+    out = np.full(shape, meta.fill_value, dtype=dtype)
+    per_shard = shard_shape[0]
+    zstd = Zstd()
+    empty = np.uint64(2**64 - 1)
+    for shard in range(-(-shape[0] // per_shard)):
+        file = path.joinpath("c", str(shard), *(["0"] * (len(shape) - 1)))
+        if not file.exists():
+            continue  # never written: fill value
+        blob = file.read_bytes()
+        index_bytes = blob[-(16 * per_shard + 4):]
+        if google_crc32c.value(index_bytes[:-4]) != int.from_bytes(index_bytes[-4:], "little"):
+            raise Car1InputError(f"{file}: shard index checksum mismatch (corrupt store)")
+        index = np.frombuffer(index_bytes[:-4], dtype="<u8").reshape(per_shard, 2)
+        for k, (offset, nbytes) in enumerate(index):
+            row = shard * per_shard + k
+            if row >= shape[0] or offset == empty:
+                continue
+            chunk = blob[int(offset): int(offset) + int(nbytes)]
+            if google_crc32c.value(chunk[:-4]) != int.from_bytes(chunk[-4:], "little"):
+                raise Car1InputError(f"{file}: chunk {k} checksum mismatch (corrupt store)")
+            out[row] = np.frombuffer(zstd.decode(chunk[:-4]), dtype=dtype.newbyteorder("<")).reshape(shape[1:])
+    return out
+
+
 @dataclass(frozen=True)
 class StoreTables:
     """The small per-sample arrays of a store, as flat numpy (indexed by store row).
@@ -74,26 +134,29 @@ class StoreTables:
     is_vehicle: np.ndarray  # (boxes,) bool
 
     @classmethod
-    def read(cls, group: Any) -> "StoreTables":
+    def read(cls, group: Any, store_path: str | Path) -> "StoreTables":
+        def whole(name: str) -> np.ndarray:
+            return read_whole_array(store_path, name, group[name])
+
         meta = group.attrs["car1"]
         categories = list(meta["categories"])
         vehicle_index = np.array([c in set(meta["vehicle_categories"]) for c in categories] + [False], dtype=bool)
-        box_count = np.asarray(group["boxes/count"][:], dtype=np.int64)
+        box_count = whole("boxes/count").astype(np.int64)
         keep = np.arange(group["boxes/footprint"].shape[1])[None, :] < box_count[:, None]  # drop padding rows
-        category = np.asarray(group["boxes/category"][:])[keep]
-        tokens = np.asarray(group["sample/token"][:], dtype=np.uint8)
+        category = whole("boxes/category")[keep]
+        tokens = whole("sample/token").astype(np.uint8)
         return cls(
             num_rows=len(box_count),
-            valid_rows=np.flatnonzero(np.asarray(group["sample/valid"][:]) == 1).astype(np.int64),
+            valid_rows=np.flatnonzero(whole("sample/valid") == 1).astype(np.int64),
             tokens=np.array([decode_token(t) for t in tokens], dtype="S32"),
-            intrinsics=np.asarray(group["camera/intrinsics"][:], dtype=np.float64),
-            cam_to_ego=np.asarray(group["camera/cam_to_ego"][:], dtype=np.float64),
-            image_size=np.asarray(group["camera/image_size"][:], dtype=np.int32),
-            jpeg_size=np.asarray(group["camera/jpeg_size"][:], dtype=np.int32),
-            radar_count=np.asarray(group["radar/count"][:], dtype=np.int32),
+            intrinsics=whole("camera/intrinsics").astype(np.float64),
+            cam_to_ego=whole("camera/cam_to_ego").astype(np.float64),
+            image_size=whole("camera/image_size").astype(np.int32),
+            jpeg_size=whole("camera/jpeg_size").astype(np.int32),
+            radar_count=whole("radar/count").astype(np.int32),
             box_offsets=np.concatenate([[0], np.cumsum(box_count)]).astype(np.int64),
-            footprints=np.asarray(group["boxes/footprint"][:], dtype=np.float32)[keep],
-            visibility=np.asarray(group["boxes/visibility"][:], dtype=np.uint8)[keep],
+            footprints=whole("boxes/footprint").astype(np.float32)[keep],
+            visibility=whole("boxes/visibility").astype(np.uint8)[keep],
             is_vehicle=vehicle_index[category],  # category -1 (padding) never survives `keep`
         )
 
@@ -134,7 +197,7 @@ class Car1Dataset(Dataset):
         self.max_radar_points = max_radar_points
         self.seed = int(seed)
         self.epoch = 0
-        self.tables = StoreTables.read(open_store(self.store_path))
+        self.tables = StoreTables.read(open_store(self.store_path), self.store_path)
         rows = self.tables.valid_rows
         if sample_indices is not None:
             positions = np.asarray(sample_indices, dtype=np.int64)

@@ -310,3 +310,50 @@ def test_worker_memory_stays_flat_over_epochs(store) -> None:
     assert rss[0] > 0
     growth = rss[-1] - rss[1]  # after the first epoch's warm-up
     assert growth < 20, rss  # measured: about +6 MB from epoch 1 to 4 (allocator settling), 2 workers
+
+
+# --------------------------------------------------------------------------- small arrays, batches
+
+
+TABLE_ARRAYS = ("sample/valid", "sample/token", "camera/intrinsics", "camera/cam_to_ego", "camera/image_size",
+                "camera/jpeg_size", "radar/count", "boxes/count", "boxes/footprint", "boxes/category", "boxes/visibility")
+
+
+def test_direct_shard_reader_equals_zarr_and_checks_crc(store, group, tmp_path) -> None:
+    import zarr
+
+    from car1_data.dataset import read_whole_array
+
+    for name in TABLE_ARRAYS:
+        direct = read_whole_array(store, name, group[name])
+        expected = np.asarray(group[name][:])
+        assert direct.dtype == expected.dtype and np.array_equal(direct, expected), name
+    plain = zarr.create_array(str(tmp_path / "plain.zarr"), shape=(5, 3), chunks=(2, 3), dtype="int16")  # no shards
+    plain[:] = np.arange(15).reshape(5, 3)
+    np.testing.assert_array_equal(read_whole_array(tmp_path / "plain.zarr", "", plain), np.arange(15).reshape(5, 3))
+    copy = tmp_path / "val.zarr"
+    shutil.copytree(store, copy)
+    shard = copy / "boxes" / "footprint" / "c" / "0" / "0" / "0" / "0"
+    blob = bytearray(shard.read_bytes())
+    blob[10] ^= 0xFF  # inside the first chunk
+    shard.write_bytes(bytes(blob))
+    with pytest.raises(Car1InputError, match="checksum"):
+        Car1Dataset(copy)
+
+
+def test_collate_offsets_with_an_empty_sample() -> None:
+    def fake(n_points: int, token: str) -> dict:
+        sample = {"images": np.zeros((6, 3, 4, 8), np.float32), "intrinsics": np.zeros((6, 3, 3), np.float32),
+                  "image_transform": np.zeros((6, 3, 3), np.float32), "cam_to_ego": np.zeros((6, 4, 4), np.float32),
+                  "bev_transform": np.eye(4, dtype=np.float32), "token": token,
+                  "radar_points": np.full((n_points, 20), n_points, np.float32),
+                  "radar_features": np.zeros((n_points, 42), np.float32)}
+        for size in (200, 256):
+            sample[f"target_{size}"] = sample[f"valid_{size}"] = np.zeros((1, size, size), np.float32)
+        return sample
+
+    batch = collate([fake(3, "a"), fake(0, "b"), fake(5, "c")])
+    assert batch["radar_offsets"].tolist() == [3, 3, 8]
+    assert batch["radar_points"].shape == (8, 20) and batch["radar_features"].shape == (8, 42)
+    assert batch["radar_points"][3:, 0].tolist() == [5.0] * 5 and batch["token"] == ["a", "b", "c"]
+    assert batch["valid_256"].shape == (3, 1, 256, 256)
