@@ -16,12 +16,11 @@ from tqdm import tqdm
 
 from car1_data.conventions import GRID_200, GRID_256
 from car1_data.errors import Car1InputError
-from car1_data.loader import make_loader
 from car1_data.store import decode_token, open_store
 
 from .car1 import CaR1, load_checkpoint
 from .metrics import VehicleIoU, condition_of
-from .train import check_store_grids, to_device
+from .train import build_loader, check_store_grids, to_device
 
 DROPS = ("camera", "radar")
 
@@ -76,8 +75,9 @@ def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = 
     model.to(dev).eval()
     modality = modality_for_drop(model, drop)
     filter_name = radar_filter or data.get("train_config", {}).get("radar_filter", "devkit")
-    loader = make_loader(store_path, batch_size=1, workers=workers, augment=False, shuffle=False, seed=0,
-                         drop_last=False, radar_filter=filter_name, limit=limit)
+    input_scale = data.get("train_config", {}).get("input_scale", 1.0)
+    loader = build_loader(store_path, augment=False, batch_size=1, shuffle=False, drop_last=False, workers=workers,
+                          seed=0, radar_filter=filter_name, input_scale=input_scale, limit=limit)
     conditions = sample_conditions(store_path)
     metric = VehicleIoU()
     shown: list[dict[str, np.ndarray]] = []

@@ -27,6 +27,8 @@ from tqdm import tqdm
 
 from car1_data.conventions import GRID_200, GRID_256
 from car1_data.errors import Car1InputError
+from car1_data.augment import ImageAugConfig
+from car1_data.dataset import Car1Dataset
 from car1_data.loader import make_loader
 from car1_data.store import open_store
 
@@ -59,6 +61,7 @@ class TrainConfig:
     max_steps: int | None = None  # stop after this many optimiser steps (smoke runs, benchmarks)
     limit_train: int | None = None  # use only the first N training samples
     limit_val: int | None = None
+    input_scale: float = 1.0  # network input size relative to CaR1's 320x800 crops (CPU demo: 0.4)
     amp: str = "auto"  # auto (bf16 on CUDA) | bf16 | off
     device: str = "auto"
     progress: bool = True
@@ -73,6 +76,36 @@ def lr_factor(step: int, total_steps: int, warmup_steps: int) -> float:
         return (step + 1) / warmup_steps
     progress = (step - warmup_steps) / max(1, total_steps - warmup_steps)
     return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+# --------------------------------------------------------------------------- data
+
+
+def image_aug_for_input_scale(scale: float) -> ImageAugConfig:
+    """CaR1's image augmentation with every size multiplied by ``scale`` (1.0 = the paper's
+    320x800 crops). Crops stay multiples of 32 pixels, as the backbone's strides need."""
+    base = ImageAugConfig()
+    if scale == 1.0:
+        return base
+    w, h = (max(32, int(round(v * scale / 32)) * 32) for v in base.final_size)
+    x0, y0 = (int(round(v * scale)) for v in base.eval_crop[:2])
+    lo, hi = base.resize_range
+    return ImageAugConfig(final_size=(w, h), resize_range=(lo * scale, hi * scale), flip_probability=base.flip_probability,
+                          rotation_degrees=base.rotation_degrees, eval_resize=base.eval_resize * scale,
+                          eval_crop=(x0, y0, x0 + w, y0 + h))
+
+
+def build_loader(path: Path, *, augment: bool, batch_size: int, shuffle: bool, drop_last: bool, workers: int,
+                 seed: int, radar_filter: str, input_scale: float, limit: int | None = None, rank: int = 0,
+                 world_size: int = 1):
+    """Dataset and loader over a store; ``limit`` keeps the first N valid samples."""
+    dataset = Car1Dataset(path, augment=augment, image_aug=image_aug_for_input_scale(input_scale),
+                          radar_filter=radar_filter, seed=seed)
+    if limit is not None and limit < len(dataset):
+        dataset = Car1Dataset(path, augment=augment, image_aug=image_aug_for_input_scale(input_scale),
+                              radar_filter=radar_filter, seed=seed, sample_indices=range(limit))
+    return make_loader(dataset, batch_size, shuffle=shuffle, num_workers=workers, seed=seed, drop_last=drop_last,
+                       num_replicas=world_size, rank=rank)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -205,12 +238,12 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     np.random.seed(cfg.seed)
 
     # ---- data: each rank its share of the training set, re-shuffled each epoch
-    train_loader = make_loader(train_path, batch_size=cfg.batch_size, workers=cfg.workers, augment=True,
-                               shuffle=True, seed=cfg.seed, rank=rank, world_size=world, drop_last=True,
-                               radar_filter=cfg.radar_filter, limit=cfg.limit_train)
-    val_loader = make_loader(val_path, batch_size=1, workers=cfg.workers, augment=False, shuffle=False,
-                             seed=cfg.seed, rank=rank, world_size=world, drop_last=False,
-                             radar_filter=cfg.radar_filter, limit=cfg.limit_val)
+    common = dict(workers=cfg.workers, seed=cfg.seed, radar_filter=cfg.radar_filter, input_scale=cfg.input_scale,
+                  rank=rank, world_size=world)
+    train_loader = build_loader(train_path, augment=True, batch_size=cfg.batch_size, shuffle=True, drop_last=True,
+                                limit=cfg.limit_train, **common)
+    val_loader = build_loader(val_path, augment=False, batch_size=1, shuffle=False, drop_last=False,
+                              limit=cfg.limit_val, **common)
     per_step = cfg.batch_size * world
     accumulation = max(1, round(cfg.effective_batch / per_step))
     micro_per_epoch = len(train_loader)
@@ -268,7 +301,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     # ---- the loop
     model.train()
     while step < total_steps and epoch < cfg.epochs:
-        train_loader.set_epoch(epoch, skip=micro_done)
+        train_loader.set_epoch(epoch)
+        if micro_done:  # resuming mid-epoch: skip what was trained on, without loading it
+            train_loader.sampler.skip_first(micro_done * cfg.batch_size)
         waited, samples = 0.0, 0
         t_last = t_step = time.perf_counter()
         for micro, batch in enumerate(train_loader, start=micro_done):

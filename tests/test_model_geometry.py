@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 import torch
 
 from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256
@@ -11,21 +10,12 @@ from car1_model.geometry import bev_cell_centres, bev_cell_index, z_bin_centres
 from car1_model.heads import GridResample
 from car1_model.synthetic import synthetic_batch
 from car1_model.view_transform import ViewTransform
+from test_model_car1 import one_torch_thread  # noqa: F401  (autouse: one torch thread on the shared cores)
 
 IMAGE = (64, 160)  # stride-8 features: 8 x 20
 STRIDE = 8
 CFG = ViewTransformConfig(z_bins=4, z_range=(-3.0, 5.0), lift_channels=1, out_channels=4)
 FRONT, FRONT_LEFT = CAMERA_ORDER.index("CAM_FRONT"), CAMERA_ORDER.index("CAM_FRONT_LEFT")
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """The machine's two cores are shared with other work: one intra-op thread avoids the
-    oversubscription that made these CPU-heavy tests 10-20x slower."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
 
 
 def project(batch: dict, cam: int, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
