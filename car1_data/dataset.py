@@ -95,8 +95,8 @@ def _read_shards(path: Path, array: Any) -> np.ndarray:
     empty = np.uint64(2**64 - 1)
     for shard in range(-(-shape[0] // per_shard)):
         file = path.joinpath("c", str(shard), *(["0"] * (len(shape) - 1)))
-        if not file.exists():
-            continue  # never written: fill value
+        if not file.exists():  # prepare writes every shard whole: a missing one is lost data
+            raise Car1InputError(f"{file}: shard file missing (store damaged); prepare the store again")
         blob = file.read_bytes()
         index_bytes = blob[-(16 * per_shard + 4):]
         if google_crc32c.value(index_bytes[:-4]) != int.from_bytes(index_bytes[-4:], "little"):

@@ -339,6 +339,9 @@ def test_direct_shard_reader_equals_zarr_and_checks_crc(store, group, tmp_path) 
     shard.write_bytes(bytes(blob))
     with pytest.raises(Car1InputError, match="checksum"):
         Car1Dataset(copy)
+    shard.unlink()
+    with pytest.raises(Car1InputError, match="shard file missing"):
+        Car1Dataset(copy)
 
 
 def test_collate_offsets_with_an_empty_sample() -> None:
