@@ -37,21 +37,43 @@ def collate(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
 class EpochSampler(Sampler):
     """Wraps a DistributedSampler; yields (epoch, index) so workers know the epoch."""
 
-    def __init__(self, base: DistributedSampler):
+    def __init__(self, base: Sampler):
         self.base = base
         self.epoch = 0
+        self.skip = 0
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
-        self.base.set_epoch(int(epoch))
+        self.skip = 0
+        if hasattr(self.base, "set_epoch"):
+            self.base.set_epoch(int(epoch))
+
+    def skip_first(self, count: int) -> None:
+        """Leave out the first ``count`` indices of this epoch (a run resumed mid-epoch)."""
+        self.skip = int(count)
 
     def __iter__(self) -> Iterator[tuple[int, int]]:
         epoch = self.epoch
-        for index in self.base:
-            yield (epoch, int(index))
+        for position, index in enumerate(self.base):
+            if position >= self.skip:
+                yield (epoch, int(index))
 
     def __len__(self) -> int:
-        return len(self.base)
+        return len(self.base) - self.skip
+
+
+class ShardSampler(Sampler):
+    """Every rank a strided share of the samples in order, without the padding that
+    DistributedSampler adds: evaluation sums over each sample exactly once."""
+
+    def __init__(self, size: int, num_replicas: int, rank: int):
+        self.indices = list(range(rank, size, num_replicas))
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
 
 
 def worker_init(worker_id: int) -> None:
@@ -91,7 +113,10 @@ def make_loader(dataset: Car1Dataset, batch_size: int, *, shuffle: bool = True, 
         rank = torch.distributed.get_rank() if distributed and rank is None else (rank or 0)
     rank = 0 if rank is None else rank
     seed = dataset.seed if seed is None else int(seed)
-    base = DistributedSampler(dataset, num_replicas=num_replicas, rank=rank, shuffle=shuffle, seed=seed, drop_last=drop_last)
+    if shuffle or drop_last:
+        base = DistributedSampler(dataset, num_replicas=num_replicas, rank=rank, shuffle=shuffle, seed=seed, drop_last=drop_last)
+    else:  # evaluation order: no shuffle, no padding with repeated samples
+        base = ShardSampler(len(dataset), num_replicas, rank)
     extra = {}
     if num_workers > 0:
         extra = dict(persistent_workers=persistent_workers, prefetch_factor=prefetch_factor,

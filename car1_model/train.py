@@ -246,14 +246,15 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                               limit=cfg.limit_val, **common)
     per_step = cfg.batch_size * world
     accumulation = max(1, round(cfg.effective_batch / per_step))
-    micro_per_epoch = len(train_loader)
-    if micro_per_epoch < accumulation:
-        raise Car1InputError(f"{train_path}: {micro_per_epoch * per_step} training samples per epoch, fewer than one "
+    batches_per_epoch = len(train_loader)
+    if batches_per_epoch < accumulation:
+        raise Car1InputError(f"{train_path}: {batches_per_epoch * per_step} training samples per epoch, fewer than one "
                              f"effective batch of {accumulation * per_step}; lower --effective-batch")
-    steps_per_epoch = micro_per_epoch // accumulation
+    steps_per_epoch = batches_per_epoch // accumulation
     total_steps = steps_per_epoch * cfg.epochs
-    if cfg.max_steps is not None:
-        total_steps = min(total_steps, cfg.max_steps)
+    # the schedule spans all epochs; --max-steps only stops early (so a resumed run is the same run)
+    stop_at = total_steps if cfg.max_steps is None else min(total_steps, cfg.max_steps)
+    micro_per_epoch = steps_per_epoch * accumulation  # a partial accumulation at an epoch's end is not run
     warmup_steps = max(1, round(cfg.warmup_epochs * steps_per_epoch))
 
     # ---- model, optimiser, schedule
@@ -277,7 +278,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if master:
         print(f"car1 train: {cfg.preset}/{cfg.mode}, {count_parameters(model) / 1e6:.2f} M parameters, {world} process(es) on "
               f"{device_type}, batch {cfg.batch_size} x {world} x {accumulation} accumulation = {per_step * accumulation}, "
-              f"{steps_per_epoch} steps/epoch, {total_steps} steps")
+              f"{steps_per_epoch} steps/epoch, {total_steps} steps" + (f" (stopping at {stop_at})" if stop_at < total_steps else ""))
 
     def save(name: str) -> None:
         states = [None] * world
@@ -295,20 +296,19 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             os.replace(tmp, out / name)  # a checkpoint on disk is always whole
 
     log = open(out / "metrics.jsonl", "a") if master else None
-    bar = tqdm(total=total_steps, initial=step, desc="train", unit="step", disable=not (master and cfg.progress),
+    bar = tqdm(total=stop_at, initial=step, desc="train", unit="step", disable=not (master and cfg.progress),
                dynamic_ncols=True)
 
     # ---- the loop
     model.train()
-    while step < total_steps and epoch < cfg.epochs:
+    while step < stop_at and epoch < cfg.epochs:
         train_loader.set_epoch(epoch)
         if micro_done:  # resuming mid-epoch: skip what was trained on, without loading it
             train_loader.sampler.skip_first(micro_done * cfg.batch_size)
-        waited, samples = 0.0, 0
+        waited, samples, parts = 0.0, 0, {}
         t_last = t_step = time.perf_counter()
         for micro, batch in enumerate(train_loader, start=micro_done):
-            t_data = time.perf_counter()
-            waited += t_data - t_last
+            waited += time.perf_counter() - t_last
             batch = to_device(batch, device)
             boundary = (micro + 1) % accumulation == 0
             sync = contextlib.nullcontext() if (boundary or not distributed) else net.no_sync()
@@ -317,31 +317,33 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                     outputs = net(batch)
                 losses = car1_loss(outputs, batch, model_cfg.loss)
                 (losses["total"] / accumulation).backward()
+            for name, value in losses.items():
+                parts[name] = parts.get(name, 0.0) + value.item() / accumulation
             samples += len(batch["token"]) * world
-            if micro < accumulation and epoch == 0 and checkpoint is None:
+            if epoch == 0 and micro < accumulation and checkpoint is None:
                 first_step_tokens.extend(batch["token"])
             micro_done = micro + 1
             if boundary:
                 grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+                lr = scheduler.get_last_lr()[0]  # the rate this step uses
                 optimizer.step()
                 optimizer.zero_grad(set_to_none=True)
                 scheduler.step()
                 step += 1
                 now = time.perf_counter()
                 if master:
-                    row = {"kind": "train", "step": step, "epoch": epoch, "lr": scheduler.get_last_lr()[0],
-                           **{k: float(v) for k, v in losses.items()}, "grad_norm": float(grad_norm),
-                           "samples_per_s": samples / max(now - t_step, 1e-9),
+                    row = {"kind": "train", "step": step, "epoch": epoch, "lr": lr, **parts,
+                           "grad_norm": grad_norm.item(), "samples_per_s": samples / max(now - t_step, 1e-9),
                            "data_wait_s": waited}
                     log.write(json.dumps(row) + "\n")
                     log.flush()
-                    bar.set_postfix(loss=f"{float(losses['total']):.3f}", lr=f"{row['lr']:.2e}")
+                    bar.set_postfix(loss=f"{parts['total']:.3f}", lr=f"{lr:.2e}")
                     bar.update(1)
-                waited, samples, t_step = 0.0, 0, now
-                if step >= total_steps:
-                    break
+                waited, samples, parts, t_step = 0.0, 0, {}, now
             t_last = time.perf_counter()
-        else:
+            if micro_done == micro_per_epoch or (boundary and step >= stop_at):
+                break
+        if micro_done == micro_per_epoch:
             epoch, micro_done = epoch + 1, 0
         # ---- validation and checkpoints at each epoch end (and at the final step)
         results = validate(net, val_loader, device, amp_dtype, distributed)

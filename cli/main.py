@@ -6,6 +6,7 @@ from cli.app import app
 from cli import inspect_cmd  # noqa: E402,F401
 from cli import synth_cmd  # noqa: E402,F401
 from cli import prepare_cmd  # noqa: E402,F401
+from cli import train_cmd  # noqa: E402,F401
 from cli import show_cmd  # noqa: E402,F401
 
 

@@ -1,0 +1,106 @@
+"""``car1 train`` and ``car1 eval``."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import typer
+
+from cli.app import app
+from cli.common import input_errors_exit_2
+
+
+@app.command("train", context_settings={"allow_extra_args": False})
+@input_errors_exit_2
+def train_command(
+    cache: Path = typer.Option(..., "--cache", help="Folder with <train-split>.zarr and <val-split>.zarr from car1 prepare."),
+    out: Path = typer.Option(..., "--out", help="Run folder: checkpoints, metrics.jsonl, curves.png."),
+    preset: str = typer.Option("full", "--preset", help="Model preset: full (the paper's sizes) or tiny."),
+    mode: str = typer.Option("fusion", "--mode", help="fusion, camera or radar."),
+    image_weights: str = typer.Option("none", "--image-weights", help="Image backbone weights: none, a local checkpoint file, or timm (download; online only)."),
+    epochs: int = typer.Option(40, "--epochs", help="Epochs."),
+    batch_size: int = typer.Option(2, "--batch-size", help="Samples per process per micro-batch."),
+    effective_batch: int = typer.Option(32, "--effective-batch", help="batch-size x processes x gradient accumulation."),
+    lr: float = typer.Option(3e-4, "--lr", help="Peak learning rate (AdamW, one-cycle cosine)."),
+    weight_decay: float = typer.Option(0.01, "--weight-decay", help="AdamW weight decay."),
+    warmup_epochs: float = typer.Option(1.0, "--warmup-epochs", help="Linear warm-up length in epochs."),
+    grad_clip: float = typer.Option(1.0, "--grad-clip", help="Gradient norm clip."),
+    workers: int = typer.Option(4, "--workers", help="DataLoader workers per process."),
+    seed: int = typer.Option(0, "--seed", help="Seed of model init, shuffling and augmentation."),
+    train_split: str = typer.Option("train", "--train-split", help="Store name of the training split."),
+    val_split: str = typer.Option("val", "--val-split", help="Store name of the validation split."),
+    radar_filter: str = typer.Option("devkit", "--radar-filter", help="devkit (the devkit's default keep-lists, as CaR1) or none."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
+    max_steps: int = typer.Option(None, "--max-steps", help="Stop after this many optimiser steps."),
+    limit_train: int = typer.Option(None, "--limit-train", help="Use only the first N training samples."),
+    limit_val: int = typer.Option(None, "--limit-val", help="Use only the first N validation samples."),
+    input_scale: float = typer.Option(1.0, "--input-scale", help="Network input size relative to CaR1's 320x800 crops (the CPU demo uses 0.4)."),
+    amp: str = typer.Option("auto", "--amp", help="auto (bf16 on CUDA), bf16 or off."),
+    device: str = typer.Option("auto", "--device", help="auto, cuda or cpu."),
+    nproc_per_node: int = typer.Option(1, "--nproc-per-node", help="Processes (GPUs) on this node: >1 launches torchrun itself."),
+) -> None:
+    """Train CaR1 (DDP under torchrun; bf16 and SyncBatchNorm on CUDA)."""
+    if nproc_per_node > 1 and "LOCAL_RANK" not in os.environ:
+        args = _without_option(sys.argv[1:], "--nproc-per-node")  # "train ..." minus the launcher option
+        command = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc_per_node}",
+                   "-m", "cli", *args]
+        raise typer.Exit(subprocess.call(command))
+    from car1_model.train import TrainConfig, train
+
+    for name, value, allowed in (("--mode", mode, ("fusion", "camera", "radar")), ("--preset", preset, ("full", "tiny")),
+                                 ("--amp", amp, ("auto", "bf16", "off")), ("--radar-filter", radar_filter, ("devkit", "none"))):
+        if value not in allowed:
+            from cli.common import fail
+
+            raise fail(f"{name} {value}: choose one of {', '.join(allowed)}")
+    result = train(TrainConfig(
+        cache=str(cache), out=str(out), preset=preset, mode=mode, image_weights=image_weights, epochs=epochs,
+        batch_size=batch_size, effective_batch=effective_batch, lr=lr, weight_decay=weight_decay,
+        warmup_epochs=warmup_epochs, grad_clip=grad_clip, workers=workers, seed=seed, train_split=train_split,
+        val_split=val_split, radar_filter=radar_filter, resume=resume, max_steps=max_steps, limit_train=limit_train,
+        limit_val=limit_val, input_scale=input_scale, amp=amp, device=device))
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"done: {result['step']} steps, best val vehicle IoU {result['best_iou']:.2f}, run folder {result['out']}")
+
+
+def _without_option(args: list[str], name: str) -> list[str]:
+    out, skip = [], False
+    for a in args:
+        if skip:
+            skip = False
+            continue
+        if a == name:
+            skip = True
+            continue
+        if a.startswith(name + "="):
+            continue
+        out.append(a)
+    return out
+
+
+@app.command("eval")
+@input_errors_exit_2
+def eval_command(
+    cache: Path = typer.Option(..., "--cache", help="A prepared store, e.g. CACHE/val.zarr."),
+    checkpoint: Path = typer.Option(..., "--checkpoint", help="A checkpoint from car1 train (best.pt or last.pt)."),
+    drop: str = typer.Option(None, "--drop", help="Sensor failure: camera or radar (the model runs on the other one)."),
+    preset: str = typer.Option(None, "--preset", help="Refuse a checkpoint of another preset."),
+    out: Path = typer.Option(None, "--out", help="Write results JSON here (default: next to the checkpoint)."),
+    gallery: Path = typer.Option(None, "--gallery", help="PNG gallery of predictions vs ground truth (default: next to the JSON)."),
+    workers: int = typer.Option(2, "--workers", help="DataLoader workers."),
+    limit: int = typer.Option(None, "--limit", help="Evaluate only the first N samples."),
+    device: str = typer.Option("auto", "--device", help="auto, cuda or cpu."),
+) -> None:
+    """Vehicle IoU (summed over the split, threshold 0.5, batch size 1), by distance and condition."""
+    from car1_model.evaluate import evaluate, format_table, save_results
+
+    suffix = f"_drop-{drop}" if drop else ""
+    out = out or checkpoint.parent / f"eval_{cache.stem}{suffix}.json"
+    gallery = gallery or out.with_suffix(".png")
+    results = evaluate(checkpoint, cache, drop=drop, workers=workers, limit=limit, device=device,
+                       expect_preset=preset, gallery=gallery)
+    save_results(results, out)
+    print(format_table(results))
+    print(f"results: {out}\ngallery: {results.get('gallery')}")

@@ -1,0 +1,160 @@
+"""Training: DDP equals one process on the same global batch, exact resume, checkpoints, eval."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from car1_data.errors import Car1InputError
+from car1_data.prepare import PrepareOptions, prepare
+from car1_model.metrics import VehicleIoU, distance_band_masks, trivial_iou
+from car1_model.train import TrainConfig, lr_factor, train
+from tests.conftest import REAL_VERSION
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def cache(real_dataroot, tmp_path_factory) -> Path:
+    """train.zarr and val.zarr: 6 real samples each (two different scenes' splits)."""
+    out = tmp_path_factory.mktemp("cache")
+    for split in ("mini_val", "val"):
+        prepare(PrepareOptions(dataroot=str(real_dataroot), version=REAL_VERSION, split=split, out=str(out),
+                               radar_sweeps=1, limit=6, workers=1, progress=False))
+    os.rename(out / "mini_val.zarr", out / "train.zarr")
+    return out
+
+
+def _config(cache: Path, out: Path, **kw) -> TrainConfig:
+    base = dict(cache=str(cache), out=str(out), preset="tiny", mode="camera", epochs=2, batch_size=1, effective_batch=2,
+                workers=0, limit_train=4, limit_val=2, input_scale=0.2, progress=False, seed=3)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _params(path: Path) -> dict[str, torch.Tensor]:
+    return torch.load(path, map_location="cpu", weights_only=False)["model"]
+
+
+def test_lr_schedule_one_cycle():
+    factors = [lr_factor(s, 100, 10) for s in range(100)]
+    assert factors[0] == pytest.approx(0.1) and factors[9] == pytest.approx(1.0)
+    assert all(a >= b for a, b in zip(factors[10:], factors[11:]))  # cosine decay
+    assert factors[-1] < 1e-3 and lr_factor(100, 100, 10) == 0.0
+
+
+def test_resume_continues_exactly(cache, tmp_path):
+    straight = train(_config(cache, tmp_path / "straight", epochs=2))
+    assert straight["step"] == 4
+    first = train(_config(cache, tmp_path / "resumed", epochs=2, max_steps=1))  # stops mid-epoch
+    assert first["step"] == 1
+    with pytest.raises(Car1InputError, match="holds a run already"):
+        train(_config(cache, tmp_path / "resumed", epochs=2))
+    second = train(_config(cache, tmp_path / "resumed", epochs=2, resume=True))
+    assert second["step"] == 4
+    a, b = _params(tmp_path / "straight" / "last.pt"), _params(tmp_path / "resumed" / "last.pt")
+    for name in a:
+        torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
+    rows = [json.loads(line) for line in (tmp_path / "straight" / "metrics.jsonl").read_text().splitlines()]
+    train_rows = [r for r in rows if r["kind"] == "train"]
+    assert [r["step"] for r in train_rows] == [1, 2, 3, 4]
+    assert {"total", "bce", "dice", "aux_bce", "lr", "samples_per_s", "data_wait_s"} <= set(train_rows[0])
+    assert train_rows[0]["lr"] == pytest.approx(3e-4 * 0.5)  # warm-up: 2 steps per epoch
+    assert [r["epoch"] for r in rows if r["kind"] == "val"] == [1, 2] and "vehicle" in rows[-1]
+    resumed_rows = [json.loads(line) for line in (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["lr"] for r in resumed_rows if r["kind"] == "train"] == [r["lr"] for r in train_rows]
+    assert (tmp_path / "straight" / "curves.png").stat().st_size > 1000 and (tmp_path / "straight" / "best.pt").exists()
+    with pytest.raises(Car1InputError, match="tiny/radar"):
+        train(_config(cache, tmp_path / "resumed", epochs=2, resume=True, mode="radar"))
+
+
+DDP_SCRIPT = textwrap.dedent(
+    """
+    import json, os, sys
+    from car1_model.train import TrainConfig, train
+    config = TrainConfig(**json.loads(sys.argv[1]))
+    result = train(config)
+    with open(os.path.join(sys.argv[2], f"rank{result['rank']}.json"), "w") as f:
+        json.dump(result, f)
+    """
+)
+
+
+def test_ddp_two_processes_equal_one_process_on_the_global_batch(cache, tmp_path):
+    """gloo, 2 ranks x batch 1 == 1 process x batch 1 x 2 accumulation: the same samples,
+    the same per-sample batch statistics, gradients averaged the same way."""
+    script = tmp_path / "ddp_train.py"
+    script.write_text(DDP_SCRIPT)
+    report = tmp_path / "reports"
+    report.mkdir()
+    ddp = _config(cache, tmp_path / "ddp", epochs=1, max_steps=1, limit_train=2)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    done = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2", str(script),
+         json.dumps(ddp.__dict__), str(report)], env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the ranks: a thread count changes float summation order
+    try:
+        single = train(_config(cache, tmp_path / "single", epochs=1, max_steps=1, limit_train=2))
+    finally:
+        torch.set_num_threads(threads)
+    ranks = [json.loads((report / f"rank{r}.json").read_text()) for r in (0, 1)]
+    assert ranks[0]["first_step_tokens"] != ranks[1]["first_step_tokens"]  # ranks see different data
+    assert sorted(ranks[0]["first_step_tokens"] + ranks[1]["first_step_tokens"]) == sorted(single["first_step_tokens"])
+    a, b = _params(tmp_path / "ddp" / "last.pt"), _params(tmp_path / "single" / "last.pt")
+    from car1_model.car1 import CaR1
+    from car1_model.config import preset
+
+    # parameters, not BatchNorm running statistics: DDP keeps rank 0's buffers by design.
+    # Adam's first step is lr * g / (|g| + eps): where a gradient is ~0, rounding in the
+    # all-reduce can flip its sign, moving that element by up to 2 lr. Everything else agrees.
+    names = [n for n, _ in CaR1(preset("tiny", mode="camera")).named_parameters()]
+    assert len(names) > 50
+    lr = ddp.lr
+    total = agree = 0
+    for name in names:
+        diff = (a[name] - b[name]).abs()
+        assert float(diff.max()) <= 2 * lr * 1.001, name
+        agree += int((diff <= 1e-6 + 1e-5 * b[name].abs()).sum())
+        total += diff.numel()
+    assert agree / total > 0.99, agree / total
+    # the averaged gradient itself: its norm (logged before clipping) is the same in both runs
+    grad_ddp = [json.loads(x) for x in (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()][0]["grad_norm"]
+    grad_one = [json.loads(x) for x in (tmp_path / "single" / "metrics.jsonl").read_text().splitlines()][0]["grad_norm"]
+    assert grad_ddp == pytest.approx(grad_one, rel=1e-4)
+    # only rank 0 wrote: one metrics row per step, no second writer
+    rows = [json.loads(line) for line in (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if r["kind"] == "train"] == [1]
+    assert rows[0]["grad_norm"] > 0 and rows[0]["lr"] > 0  # a real step was taken
+    assert sorted(p.name for p in (tmp_path / "ddp").iterdir()) == ["best.pt", "config.json", "curves.png", "last.pt", "metrics.jsonl"]
+
+
+def test_vehicle_iou_protocols_by_hand():
+    metric = VehicleIoU()
+    logits = torch.full((1, 1, 200, 200), -5.0)
+    target = torch.zeros(1, 1, 200, 200)
+    valid = torch.ones(1, 1, 200, 200)
+    target[0, 0, 100:110, 100:110] = 1  # 100 vehicle cells near the ego (x, y in [0, 5))
+    logits[0, 0, 100:105, 100:110] = 5  # predicts half of them
+    logits[0, 0, 10:12, 10:15] = 5  # and 10 cells far away (x, y ~ -44 m)
+    valid[0, 0, 150:152, 150:155] = 0  # 10 ignored (visibility-1) cells
+    logits[0, 0, 150:152, 150:155] = 5  # predictions there do not count in "vehicle"
+    metric.update(logits, target, valid, [["night"]])
+    r = metric.results()
+    assert r["vehicle"] == pytest.approx(100 * 50 / 110)
+    assert r["vehicle_all"] == pytest.approx(100 * 60 / 120)  # ignored cells are vehicles here
+    assert r["vehicle@0-20m"] == pytest.approx(100 * 50 / 100)
+    assert r["vehicle@35-50m"] == pytest.approx(0.0)
+    assert r["vehicle@night"] == r["vehicle"] and "vehicle@day" not in r
+    bands = distance_band_masks()
+    assert sum(int(m.sum()) for m in bands.values()) == 200 * 200
+    t = target[:, 0].numpy()
+    assert trivial_iou(t, valid[:, 0].numpy(), np.zeros((200, 200))) == 0.0
