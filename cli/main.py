@@ -8,6 +8,7 @@ from cli import synth_cmd  # noqa: E402,F401
 from cli import prepare_cmd  # noqa: E402,F401
 from cli import train_cmd  # noqa: E402,F401
 from cli import show_cmd  # noqa: E402,F401
+from cli import demo_cmd  # noqa: E402,F401
 
 
 def main() -> None:

@@ -1,0 +1,126 @@
+"""Learnability: the tiny preset trained on a synthetic world's train scenes, evaluated on its
+held-out val scenes, in fusion, camera-only and radar-only modes, against trivial predictors
+(all background; the mean-occupancy map of the training set thresholded at its best value).
+
+    .venv/bin/python -m bench.bench_learnability [--scenes 6 --samples 16 --epochs 8 --parallel 2]
+
+Camera-only well above the trivial predictors is the end-to-end proof that the camera
+geometry (intrinsics, A·K, cam_to_ego, lifting, labels) is right. Writes its section of
+docs/benchmarks.md and a PNG of the validation curves.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.report import machine_line, write_section
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def trivial_baselines(train_store: Path, val_store: Path) -> dict[str, float]:
+    """IoU (visible-vehicle protocol) of all-background and of the training mean-occupancy map."""
+    from car1_data.augment import labels_from_visibility_map
+    from car1_data.store import open_store
+    from car1_model.metrics import trivial_iou
+
+    def targets(path: Path):
+        store = open_store(path)
+        valid_rows = np.flatnonzero(store["sample/valid"][:])
+        vis = store["bev/visibility_200"][:][valid_rows]
+        pairs = [labels_from_visibility_map(v) for v in vis]
+        return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
+
+    train_t, _ = targets(train_store)
+    val_t, val_v = targets(val_store)
+    occupancy = train_t.mean(axis=0)
+    best = max(trivial_iou(val_t, val_v, occupancy >= q) for q in np.linspace(0.02, 0.9, 45))
+    return {"all background": trivial_iou(val_t, val_v, np.zeros_like(occupancy)),
+            "mean occupancy (best threshold, chosen on val)": best}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--work", default="/tmp/car1-learnability")
+    parser.add_argument("--scenes", type=int, default=6)
+    parser.add_argument("--val-scenes", type=int, default=2)
+    parser.add_argument("--samples", type=int, default=16)
+    parser.add_argument("--epochs", type=int, default=8)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--effective-batch", type=int, default=4)
+    parser.add_argument("--input-scale", type=float, default=0.4)
+    parser.add_argument("--parallel", type=int, default=2, help="modes trained at once (one core each)")
+    parser.add_argument("--modes", default="fusion,camera,radar")
+    args = parser.parse_args()
+    work = Path(args.work)
+    car1 = [sys.executable, "-m", "cli"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    started = time.perf_counter()
+    world = work / "world"
+    if not (world / "car1_synth_complete.json").exists():
+        subprocess.run([*car1, "synth", "--out", str(world), "--scenes", str(args.scenes), "--samples", str(args.samples),
+                        "--val-scenes", str(args.val_scenes), "--overwrite"], check=True, env=env)
+    cache = work / "cache"
+    subprocess.run([*car1, "prepare", "--dataroot", str(world), "--version", "v1.0-trainval", "--split", "train,val",
+                    "--out", str(cache), "--image-scale", "0.3"], check=True, env=env)
+    t_data = time.perf_counter() - started
+
+    modes = [m for m in args.modes.split(",") if m]
+    pending, running = list(modes), []
+    while pending or running:
+        while pending and len(running) < args.parallel:
+            mode = pending.pop(0)
+            run = work / f"run-{mode}"
+            subprocess.run(["rm", "-rf", str(run)], check=True)
+            command = [*car1, "train", "--cache", str(cache), "--out", str(run), "--preset", "tiny", "--mode", mode,
+                       "--epochs", str(args.epochs), "--batch-size", "2", "--effective-batch", str(args.effective_batch),
+                       "--lr", str(args.lr), "--workers", "1", "--input-scale", str(args.input_scale)]
+            log = open(work / f"train-{mode}.log", "w")
+            running.append((mode, subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)))
+        time.sleep(2)
+        for mode, process in list(running):
+            if process.poll() is not None:
+                running.remove((mode, process))
+                if process.returncode != 0:
+                    raise SystemExit(f"training {mode} failed: see {work / f'train-{mode}.log'}")
+    t_train = time.perf_counter() - started - t_data
+    results: dict[str, dict] = {}
+    for mode in modes:
+        out = work / f"eval-{mode}.json"
+        subprocess.run([*car1, "eval", "--cache", str(cache / "val.zarr"), "--checkpoint", str(work / f"run-{mode}" / "best.pt"),
+                        "--out", str(out), "--workers", "1"], check=True, env=env)
+        results[mode] = json.loads(out.read_text())
+    trivial = trivial_baselines(cache / "train.zarr", cache / "val.zarr")
+    best_trivial = max(trivial.values())
+
+    rows = [f"| {mode} | {r['iou']['vehicle']:.1f} | {r['iou']['vehicle_all']:.1f} | "
+            f"{r['iou'].get('vehicle@0-20m', float('nan')):.1f} | {r['iou']['vehicle'] / max(best_trivial, 1e-9):.1f}x |"
+            for mode, r in results.items()]
+    rows += [f"| trivial: {name} | {value:.1f} | | | |" for name, value in trivial.items()]
+    val_samples = results[modes[0]]["samples"]
+    table = (
+        "## Learnability on a synthetic world (tiny preset)\n\n"
+        f"`bench/bench_learnability.py`: `car1 synth` {args.scenes} scenes x {args.samples} samples "
+        f"({args.val_scenes} scenes held out as val, {val_samples} val samples), prepared with 7 radar sweeps; "
+        f"tiny preset, {args.epochs} epochs, effective batch {args.effective_batch}, lr {args.lr:g}, input scale "
+        f"{args.input_scale} ({int(320 * args.input_scale)}x{int(800 * args.input_scale)} crops), CPU. "
+        f"Data {t_data / 60:.1f} min, training {t_train / 60:.1f} min ({args.parallel} modes at once, one thread each). "
+        f"{machine_line()}.\n\n"
+        "| model | vehicle IoU (vis >= 2) | all vehicles | 0-20 m | vs best trivial |\n| --- | --- | --- | --- | --- |\n"
+        + "\n".join(rows)
+        + "\n\nIoU summed over the val split, threshold 0.5, batch size 1. The mean-occupancy threshold is chosen on val "
+        "(an optimistic baseline). Curves: each run's `curves.png` under the work folder."
+    )
+    print(table)
+    write_section("learnability", table)
+
+
+if __name__ == "__main__":
+    main()
