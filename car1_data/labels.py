@@ -26,41 +26,43 @@ def box_footprints(center: np.ndarray, size: np.ndarray, rotation: np.ndarray) -
     return corners[:, BOTTOM_CORNERS, :2].astype(np.float32)
 
 
-def _inside_convex(px: np.ndarray, py: np.ndarray, polygon: np.ndarray) -> np.ndarray:
-    """Points (any shape) inside or on a convex polygon (K, 2) of either orientation."""
-    poly = polygon.astype(np.float64)
-    nxt = np.roll(poly, -1, axis=0)
-    # cross product of each edge with (point - edge start); same sign for all edges = inside
-    cross = (nxt[:, 0] - poly[:, 0])[:, None] * (py.ravel()[None, :] - poly[:, 1, None]) - (
-        nxt[:, 1] - poly[:, 1]
-    )[:, None] * (px.ravel()[None, :] - poly[:, 0, None])
-    inside = (cross >= 0).all(axis=0) | (cross <= 0).all(axis=0)
-    return inside.reshape(px.shape)
-
-
 def rasterise_max(footprints: np.ndarray, values: np.ndarray, grid: BevGrid, dtype=np.uint8) -> np.ndarray:
     """(size, size) map: per cell the largest ``value`` among footprints containing the
-    cell centre, 0 where none does. Only cells in each footprint's bounding box are tested."""
+    cell centre (inside or on an edge), 0 where none does.
+
+    Vectorised over boxes: every cell centre in each footprint's bounding window is a
+    candidate (box, i, j); a candidate is inside when the cross products of the 4 edges with
+    (centre - edge start) share a sign. The polygons may be convex quadrilaterals of either
+    orientation (flips in augmentation reverse it).
+    """
     out = np.zeros(grid.shape, dtype=dtype)
-    cx = grid.cell_centers_x()
-    cy = grid.cell_centers_y()
+    polygons = np.asarray(footprints, dtype=np.float64).reshape(-1, 4, 2)
+    values = np.asarray(values)
+    keep = (values > 0) & np.isfinite(polygons).all(axis=(1, 2))
+    polygons, values = polygons[keep], values[keep]
+    if len(polygons) == 0:
+        return out
     r = grid.resolution
-    for polygon, value in zip(np.asarray(footprints), np.asarray(values)):
-        if value <= 0 or not np.isfinite(polygon).all():
-            continue
-        lo = polygon.min(axis=0).astype(np.float64)
-        hi = polygon.max(axis=0).astype(np.float64)
-        # candidate cells: centres within [lo, hi] (index range from the centre formula, padded by one)
-        i0 = max(int(np.floor((lo[0] - grid.x0) / r - 0.5)), 0)
-        i1 = min(int(np.ceil((hi[0] - grid.x0) / r - 0.5)), grid.size - 1)
-        j0 = max(int(np.floor((lo[1] - grid.y0) / r - 0.5)), 0)
-        j1 = min(int(np.ceil((hi[1] - grid.y0) / r - 0.5)), grid.size - 1)
-        if i0 > i1 or j0 > j1:
-            continue
-        px, py = np.meshgrid(cx[i0:i1 + 1], cy[j0:j1 + 1], indexing="ij")
-        inside = _inside_convex(px, py, polygon)
-        window = out[i0:i1 + 1, j0:j1 + 1]
-        np.maximum(window, np.where(inside, value, 0).astype(dtype), out=window)
+    lo, hi = polygons.min(axis=1), polygons.max(axis=1)  # (n, 2)
+    # candidate cells: centres within [lo, hi] (index range from the centre formula, padded by one)
+    i0 = np.maximum(np.floor((lo[:, 0] - grid.x0) / r - 0.5), 0).astype(np.int64)
+    i1 = np.minimum(np.ceil((hi[:, 0] - grid.x0) / r - 0.5), grid.size - 1).astype(np.int64)
+    j0 = np.maximum(np.floor((lo[:, 1] - grid.y0) / r - 0.5), 0).astype(np.int64)
+    j1 = np.minimum(np.ceil((hi[:, 1] - grid.y0) / r - 0.5), grid.size - 1).astype(np.int64)
+    ni, nj = np.maximum(i1 - i0 + 1, 0), np.maximum(j1 - j0 + 1, 0)
+    counts = ni * nj
+    if counts.sum() == 0:
+        return out
+    box = np.repeat(np.arange(len(polygons)), counts)
+    local = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    i = i0[box] + local // nj[box]
+    j = j0[box] + local % nj[box]
+    px, py = grid.cell_centers_x()[i], grid.cell_centers_y()[j]
+    poly = polygons[box]  # (m, 4, 2)
+    edge = np.roll(poly, -1, axis=1) - poly
+    cross = edge[:, :, 0] * (py[:, None] - poly[:, :, 1]) - edge[:, :, 1] * (px[:, None] - poly[:, :, 0])
+    inside = (cross >= 0).all(axis=1) | (cross <= 0).all(axis=1)
+    np.maximum.at(out, (i[inside], j[inside]), values[box[inside]].astype(dtype))
     return out
 
 
