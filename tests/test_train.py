@@ -158,3 +158,55 @@ def test_vehicle_iou_protocols_by_hand():
     assert sum(int(m.sum()) for m in bands.values()) == 200 * 200
     t = target[:, 0].numpy()
     assert trivial_iou(t, valid[:, 0].numpy(), np.zeros((200, 200))) == 0.0
+
+
+def test_eval_command_and_bad_input(cache, tmp_path):
+    import shutil
+
+    import zarr
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    train(_config(cache, tmp_path / "run", epochs=1, max_steps=1, mode="fusion"))
+    checkpoint = tmp_path / "run" / "best.pt"
+    runner = CliRunner()
+
+    def car1(*args):
+        return runner.invoke(app, [str(a) for a in args])
+
+    ok = car1("eval", "--cache", cache / "val.zarr", "--checkpoint", checkpoint, "--out", tmp_path / "eval.json", "--workers", 0)
+    assert ok.exit_code == 0, ok.output
+    results = json.loads((tmp_path / "eval.json").read_text())
+    assert results["samples"] == 6 and {"vehicle", "vehicle_all", "vehicle@0-20m"} <= set(results["iou"])
+    for name, sums in results["counts"].items():
+        assert 0 <= sums["intersection"] <= sums["union"], name
+    assert "IoU on 6 samples" in ok.output and (tmp_path / "eval.png").stat().st_size > 10_000
+    dropped = car1("eval", "--cache", cache / "val.zarr", "--checkpoint", checkpoint, "--drop", "camera",
+                   "--out", tmp_path / "drop.json", "--workers", 0)
+    assert dropped.exit_code == 0 and json.loads((tmp_path / "drop.json").read_text())["drop"] == "camera"
+
+    def fails(message, *args):
+        result = car1(*args)
+        assert result.exit_code == 2, result.output
+        assert message in result.output, result.output
+
+    fails("a tiny checkpoint, not full", "eval", "--cache", cache / "val.zarr", "--checkpoint", checkpoint, "--preset", "full")
+    fails("--drop sideways: choose camera or radar", "eval", "--cache", cache / "val.zarr", "--checkpoint", checkpoint,
+          "--drop", "sideways")
+    fails("not a zarr store", "eval", "--cache", tmp_path / "nowhere.zarr", "--checkpoint", checkpoint)
+    fails("--checkpoint", "eval", "--cache", cache / "val.zarr", "--checkpoint", tmp_path / "missing.pt")
+    torch.save({"weights": 1}, tmp_path / "foreign.pt")
+    fails("not a car1 checkpoint", "eval", "--cache", cache / "val.zarr", "--checkpoint", tmp_path / "foreign.pt")
+    # a store prepared with other grids, and an incomplete one
+    other = tmp_path / "other.zarr"
+    shutil.copytree(cache / "val.zarr", other)
+    group = zarr.open_group(str(other), mode="r+")
+    meta = dict(group.attrs["car1"])
+    meta["grids"] = {**meta["grids"], "200": {**meta["grids"]["200"], "resolution": 0.25}}
+    group.attrs["car1"] = meta
+    fails("prepared with BEV grid", "eval", "--cache", other, "--checkpoint", checkpoint)
+    group.attrs["car1"] = {**meta, "complete": False}
+    fails("store is incomplete", "eval", "--cache", other, "--checkpoint", checkpoint)
+    fails("holds a run already", "train", "--cache", cache, "--out", tmp_path / "run", "--preset", "tiny")
+    fails("--mode both: choose one of", "train", "--cache", cache, "--out", tmp_path / "new", "--mode", "both")
