@@ -507,6 +507,11 @@ def prepare(options: PrepareOptions, splits: list[str] | None = None) -> list[Pr
     if not names:
         raise Car1InputError("--split: give at least one split name")
     nusc = open_nuscenes(options.dataroot, options.version)
+    known = {c["name"] for c in nusc.category}
+    unknown = sorted(set(options.vehicle_categories or ()) - known)
+    if unknown:
+        raise Car1InputError(f"--vehicle-categories: {', '.join(unknown)} not in this dataroot's category table "
+                             f"(known: {', '.join(sorted(known))})")
     indexes = [build_index(options.dataroot, options.version, name, radar_sweeps=options.radar_sweeps,
                            limit=options.limit, progress=options.progress, nusc=nusc) for name in names]
     del nusc  # workers never see it; free the devkit's tables before forking workers

@@ -28,6 +28,7 @@ def prepare_command(
     on_error: str = typer.Option("fail", "--on-error", help="fail: stop at a bad file (store stays resumable); skip: leave the sample out and list it."),
     missing_sweeps: str = typer.Option("fail", "--missing-sweeps", help="fail: stop at a missing radar sweep file; skip: use the sweeps that exist."),
     limit: int = typer.Option(None, "--limit", help="Only the first N samples of each split."),
+    vehicle_categories: str = typer.Option(None, "--vehicle-categories", help="Comma-separated nuScenes categories that count as vehicles (default: every vehicle.* category)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store (complete, partial or with other options)."),
 ) -> None:
     """Accumulate radar sweeps, rasterise BEV labels, store images and calibration into OUT/<split>.zarr.
@@ -39,6 +40,7 @@ def prepare_command(
         radar_min_distance=radar_min_distance, object_motion_compensation=object_motion_compensation,
         image_scale=image_scale, jpeg_quality=jpeg_quality, samples_per_shard=samples_per_shard, workers=workers,
         on_error=on_error, missing_sweeps=missing_sweeps, limit=limit, overwrite=overwrite,
+        vehicle_categories=tuple(c.strip() for c in vehicle_categories.split(",") if c.strip()) if vehicle_categories else None,
     )
     for summary in prepare(options):
         print(summary.line())

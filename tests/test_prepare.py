@@ -77,6 +77,21 @@ def test_store_describes_itself(stores):
         assert any(type(c).__name__ == "Crc32cCodec" for c in codecs.codecs)
 
 
+def test_numeric_arrays_read_by_tensorstore(stores):
+    """Any zarr v3 reader, not only zarr-python: tensorstore reads every array identically
+    (sharding, zstd and CRC32C codecs included)."""
+    import tensorstore as ts
+
+    omc, _ = stores
+    root = Path(omc.store.root)
+    names = [name for name, member in omc.members(max_depth=None) if isinstance(member, zarr.Array)]
+    assert len(names) == 28
+    for name in names:
+        spec = {"driver": "zarr3", "kvstore": {"driver": "file", "path": str(root / name)}}
+        theirs = ts.open(spec, read=True).result().read().result()
+        np.testing.assert_array_equal(theirs, omc[name][:], err_msg=name)
+
+
 def test_radar_xyz_equal_devkit_multisweep_moved_into_ref(stores, real_nusc, devkit_filters_disabled):
     _, raw = stores
     checked = 0
@@ -397,3 +412,75 @@ def test_parallel_workers_equal_single_worker(real_dataroot, tmp_path):
     prepare(_options(real_dataroot, tmp_path / "one", limit=6, samples_per_shard=2))
     prepare(_options(real_dataroot, tmp_path / "two", limit=6, samples_per_shard=2, workers=2))
     _assert_stores_equal(tmp_path / "one" / "val.zarr", tmp_path / "two" / "val.zarr")
+
+
+# --------------------------------------------------------------------------- a synthetic world with sweeps
+
+
+@pytest.fixture(scope="module")
+def synth_stores(synth_world, tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth-prepared")
+    base = dict(dataroot=str(synth_world.dataroot), version=synth_world.version, split="val", radar_sweeps=7,
+                workers=1, progress=False)
+    prepare(PrepareOptions(out=str(out / "raw"), object_motion_compensation=False, **base))
+    prepare(PrepareOptions(out=str(out / "omc"), **base))
+    return open_store(out / "raw" / "val.zarr"), open_store(out / "omc" / "val.zarr")
+
+
+def test_seven_sweeps_equal_devkit_multisweep_with_rotated_velocities(synth_stores, synth_nusc, devkit_filters_disabled):
+    raw, omc = synth_stores
+    assert raw["radar/points"].shape[1] == 5 * 7 * 125
+    sweeps = raw["radar/sweeps"][:]
+    assert sweeps.max() == 7 and sweeps.min() >= 1  # full histories except near the scene start
+    checked = older = 0
+    for s in range(raw["sample/token"].shape[0]):
+        token = decode_token(raw["sample/token"][s])
+        rec = synth_nusc.get("sample", token)
+        pose, lidar_cs = _ref_pose(synth_nusc, token)
+        n = int(raw["radar/count"][s])
+        points = raw["radar/points"][s][:n]
+        for sensor, channel in enumerate(RADAR_ORDER):
+            pc, times = RadarPointCloud.from_file_multisweep(synth_nusc, rec, channel, "LIDAR_TOP", nsweeps=7, min_distance=1.0)
+            xyz = np.array([Quaternion(lidar_cs["rotation"]).rotate(p) for p in pc.points[:3].T]).reshape(-1, 3)
+            xyz = xyz + np.array(lidar_cs["translation"])
+            ours = points[points[:, COL["sensor"]] == sensor]
+            assert len(ours) == pc.nbr_points()
+            np.testing.assert_allclose(ours[:, :3], xyz, rtol=0, atol=2e-5 * max(1.0, np.abs(xyz).max()))
+            np.testing.assert_allclose(ours[:, COL["dt"]], times[0], atol=1e-6)
+            # velocities: rotated by each sweep's own sensor -> ref rotation (quaternion algebra)
+            sd = synth_nusc.get("sample_data", rec["data"][channel])
+            for k in range(int(sweeps[s, sensor])):
+                cs = synth_nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+                sweep_pose = synth_nusc.get("ego_pose", sd["ego_pose_token"])
+                q = Quaternion(pose["rotation"]).inverse * Quaternion(sweep_pose["rotation"]) * Quaternion(cs["rotation"])
+                mine = ours[ours[:, COL["sweep"]] == k]
+                file_pc = RadarPointCloud.from_file(str(Path(synth_nusc.dataroot) / sd["filename"]))
+                file_pc.remove_close(1.0)
+                v = np.array([q.rotate([a, b, 0.0]) for a, b in zip(file_pc.points[8], file_pc.points[9])]).reshape(-1, 3)
+                np.testing.assert_allclose(mine[:, COL["vx_comp"]], v[:, 0], atol=1e-4)
+                np.testing.assert_allclose(mine[:, COL["vy_comp"]], v[:, 1], atol=1e-4)
+                older += int(k > 0) * len(mine)
+                if sd["prev"]:
+                    sd = synth_nusc.get("sample_data", sd["prev"])
+            checked += len(ours)
+        moved = omc["radar/points"][s][:n]
+        np.testing.assert_allclose(moved[:, :2], points[:, :2] + points[:, 4:6] * points[:, COL["dt"], None], atol=1e-4)
+    assert checked > 1000 and older > checked / 2
+
+
+def test_vehicle_categories_option(real_dataroot, tmp_path):
+    [summary] = prepare(_options(real_dataroot, tmp_path, limit=2, vehicle_categories=("vehicle.car",)))
+    store = open_store(tmp_path / "val.zarr")
+    meta = store.attrs["car1"]
+    assert meta["vehicle_categories"] == ["vehicle.car"]
+    cars = [meta["categories"].index("vehicle.car")]
+    for s in range(2):
+        count = int(store["boxes/count"][s])
+        from car1_data.labels import rasterise_vehicle_labels
+
+        footprints = store["boxes/footprint"][s][:count]
+        is_car = np.isin(store["boxes/category"][s][:count], cars)
+        vis, _ = rasterise_vehicle_labels(footprints, store["boxes/visibility"][s][:count], is_car, GRID_200)
+        np.testing.assert_array_equal(store["bev/visibility_200"][s], vis)
+    with pytest.raises(Car1InputError, match="--vehicle-categories: vehicle.spaceship not in"):
+        prepare(_options(real_dataroot, tmp_path / "x", limit=2, vehicle_categories=("vehicle.spaceship",)))
