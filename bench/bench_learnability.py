@@ -46,6 +46,59 @@ def trivial_baselines(train_store: Path, val_store: Path) -> dict[str, float]:
             "mean occupancy (best threshold, chosen on val)": best}
 
 
+def geometry_probe(cache: Path, input_scale: float, steps: int = 300) -> dict[str, float]:
+    """Val IoU of a 3-layer conv on *raw image colours* lifted into BEV by the model's own
+    lifting with the loader's matrices (A, K, cam_to_ego): right geometry, and the same with
+    each image lifted through another camera's extrinsics. No learned image features: what it
+    finds, the geometry put there."""
+    import torch
+
+    from car1_data.conventions import GRID_256
+    from car1_model.geometry import ego_to_pixel_matrices, voxel_centres
+    from car1_model.train import build_loader
+    from car1_model.view_transform import lift_to_voxels
+
+    z_bins = 8
+    voxels = voxel_centres(GRID_256, (-3.0, 5.0), z_bins)
+
+    def lifted(split: str, wrong: bool):
+        loader = build_loader(cache / f"{split}.zarr", augment=False, batch_size=1, shuffle=False, drop_last=False,
+                              workers=0, seed=0, radar_filter="devkit", input_scale=input_scale)
+        xs, ys, vs = [], [], []
+        for batch in loader:
+            images = batch["images"][0]
+            colours = torch.nn.functional.avg_pool2d(images, 4).unsqueeze(0)
+            cam_to_ego = batch["cam_to_ego"][:, [1, 2, 3, 4, 5, 0]] if wrong else batch["cam_to_ego"]
+            ego_to_cam, pixel = ego_to_pixel_matrices(batch["intrinsics"], batch["image_transform"], cam_to_ego)
+            volume = lift_to_voxels(colours, voxels, ego_to_cam, pixel, tuple(images.shape[-2:]), (1.0, 60.0))
+            xs.append(volume.view(3 * z_bins, GRID_256.size, GRID_256.size))
+            ys.append(batch["target_256"][0])
+            vs.append(batch["valid_256"][0])
+        return torch.stack(xs), torch.stack(ys), torch.stack(vs)
+
+    out = {}
+    for wrong in (False, True):
+        torch.manual_seed(0)
+        x_train, y_train, v_train = lifted("train", wrong)
+        x_val, y_val, v_val = lifted("val", wrong)
+        net = torch.nn.Sequential(torch.nn.Conv2d(3 * z_bins, 32, 3, padding=1), torch.nn.ReLU(),
+                                  torch.nn.Conv2d(32, 32, 3, padding=1), torch.nn.ReLU(), torch.nn.Conv2d(32, 1, 3, padding=1))
+        optimizer = torch.optim.Adam(net.parameters(), 3e-3)
+        for _ in range(steps):
+            pick = torch.randint(0, len(x_train), (8,))
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(
+                net(x_train[pick]), y_train[pick], reduction="none", pos_weight=torch.tensor(5.0))
+            optimizer.zero_grad()
+            (loss * v_train[pick]).mean().backward()
+            optimizer.step()
+        with torch.no_grad():
+            pred, target, valid = torch.sigmoid(net(x_val)) > 0.5, y_val > 0.5, v_val > 0.5
+            union = float(((pred | target) & valid).sum())
+            iou = 100.0 * float((pred & target & valid).sum()) / union if union else float("nan")
+        out["geometry probe: lifted raw colours, " + ("extrinsics of the wrong cameras" if wrong else "right geometry")] = iou
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--work", default="/tmp/car1-learnability")
@@ -58,6 +111,7 @@ def main() -> None:
     parser.add_argument("--input-scale", type=float, default=0.4)
     parser.add_argument("--parallel", type=int, default=2, help="modes trained at once (one core each)")
     parser.add_argument("--modes", default="fusion,camera,radar")
+    parser.add_argument("--skip-train", action="store_true", help="evaluate the run-<mode> folders already there")
     args = parser.parse_args()
     work = Path(args.work)
     car1 = [sys.executable, "-m", "cli"]
@@ -73,7 +127,7 @@ def main() -> None:
     t_data = time.perf_counter() - started
 
     modes = [m for m in args.modes.split(",") if m]
-    pending, running = list(modes), []
+    pending, running = ([] if args.skip_train else list(modes)), []
     while pending or running:
         while pending and len(running) < args.parallel:
             mode = pending.pop(0)
@@ -99,24 +153,34 @@ def main() -> None:
         results[mode] = json.loads(out.read_text())
     trivial = trivial_baselines(cache / "train.zarr", cache / "val.zarr")
     best_trivial = max(trivial.values())
+    probe = geometry_probe(cache, args.input_scale)
 
-    rows = [f"| {mode} | {r['iou']['vehicle']:.1f} | {r['iou']['vehicle_all']:.1f} | "
+    def settings(mode: str) -> str:
+        c = json.loads((work / f"run-{mode}" / "config.json").read_text())
+        return f"{c['epochs']} epochs, lr {c['lr']:g}, eff. batch {c['effective_batch']}"
+
+    rows = [f"| tiny, {mode} ({settings(mode)}) | {r['iou']['vehicle']:.1f} | {r['iou']['vehicle_all']:.1f} | "
             f"{r['iou'].get('vehicle@0-20m', float('nan')):.1f} | {r['iou']['vehicle'] / max(best_trivial, 1e-9):.1f}x |"
             for mode, r in results.items()]
+    rows += [f"| {name} | {value:.1f} | | | {value / max(best_trivial, 1e-9):.1f}x |" for name, value in probe.items()]
     rows += [f"| trivial: {name} | {value:.1f} | | | |" for name, value in trivial.items()]
     val_samples = results[modes[0]]["samples"]
     table = (
         "## Learnability on a synthetic world (tiny preset)\n\n"
         f"`bench/bench_learnability.py`: `car1 synth` {args.scenes} scenes x {args.samples} samples "
         f"({args.val_scenes} scenes held out as val, {val_samples} val samples), prepared with 7 radar sweeps; "
-        f"tiny preset, {args.epochs} epochs, effective batch {args.effective_batch}, lr {args.lr:g}, input scale "
-        f"{args.input_scale} ({int(320 * args.input_scale)}x{int(800 * args.input_scale)} crops), CPU. "
-        f"Data {t_data / 60:.1f} min, training {t_train / 60:.1f} min ({args.parallel} modes at once, one thread each). "
+        f"tiny preset trained with `car1 train` (settings per row, from each run's config.json), input scale "
+        f"{args.input_scale} ({int(320 * args.input_scale)}x{int(800 * args.input_scale)} crops), CPU, no pretrained weights. "
+        f"Data {t_data / 60:.1f} min" + ("" if args.skip_train else f", training {t_train / 60:.1f} min ({args.parallel} modes at once, one thread each)") + ". "
         f"{machine_line()}.\n\n"
         "| model | vehicle IoU (vis >= 2) | all vehicles | 0-20 m | vs best trivial |\n| --- | --- | --- | --- | --- |\n"
         + "\n".join(rows)
         + "\n\nIoU summed over the val split, threshold 0.5, batch size 1. The mean-occupancy threshold is chosen on val "
-        "(an optimistic baseline). Curves: each run's `curves.png` under the work folder."
+        "(an optimistic baseline). The geometry probe lifts the network-input images themselves (ImageNet-normalised "
+        "colours, 4x4 average-pooled) with the model's `lift_to_voxels` and the loader's A, K and cam_to_ego into the "
+        "256 grid x 8 height bins, then fits a 3-layer 3x3 conv for 300 Adam steps on the train scenes (BCE, "
+        "pos_weight 5) and is scored on the val scenes at the 256 grid; the second row lifts each image through "
+        "another camera's extrinsics. Curves: each run's `curves.png` under the work folder."
     )
     print(table)
     write_section("learnability", table)
