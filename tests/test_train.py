@@ -210,3 +210,18 @@ def test_eval_command_and_bad_input(cache, tmp_path):
     fails("store is incomplete", "eval", "--cache", other, "--checkpoint", checkpoint)
     fails("holds a run already", "train", "--cache", cache, "--out", tmp_path / "run", "--preset", "tiny")
     fails("--mode both: choose one of", "train", "--cache", cache, "--out", tmp_path / "new", "--mode", "both")
+
+
+def test_train_nproc_per_node_launches_torchrun(cache, tmp_path):
+    out = tmp_path / "launched"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    done = subprocess.run(
+        [sys.executable, "-m", "cli", "train", "--cache", str(cache), "--out", str(out), "--preset", "tiny", "--mode", "camera",
+         "--epochs", "1", "--batch-size", "1", "--effective-batch", "2", "--workers", "0", "--limit-train", "2",
+         "--limit-val", "2", "--input-scale", "0.2", "--max-steps", "1", "--nproc-per-node", "2"],
+        env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "2 process(es)" in done.stdout and "batch 1 x 2 x 1 accumulation = 2" in done.stdout
+    assert done.stdout.count("done: 1 steps") == 1  # rank 0 alone reports
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["kind"] for r in rows] == ["train", "val"]
