@@ -66,13 +66,71 @@ def read_whole_array(store_path: str | Path, name: str, array: Any) -> np.ndarra
         return np.asarray(array[:])
 
 
+class ShardRowReader:
+    """One sample (row) of a store array per call, read straight from its shard file: a
+    pread of the chunk, its CRC32C checked, zstd-decoded. zarr-python's async machinery costs
+    several ms per call; this is what the loader's per-sample reads need. Shard indexes are
+    cached per process. Arrays not in prepare's layout fall back to zarr."""
+
+    def __init__(self, store_path: str | Path, name: str, array: Any):
+        self.path = Path(store_path) / name
+        self.array = array
+        self.indexes: dict[int, np.ndarray] = {}
+        try:
+            _check_layout(array)
+            self.direct = True
+        except _LayoutNotHandled:
+            self.direct = False
+        meta = array.metadata
+        self.shape = tuple(meta.shape)
+        self.per_shard = tuple(meta.chunk_grid.chunk_shape)[0]
+        self.dtype = np.dtype(meta.dtype.to_native_dtype())
+        self.fill = meta.fill_value
+
+    def _file(self, shard: int) -> Path:
+        return self.path.joinpath("c", str(shard), *(["0"] * (len(self.shape) - 1)))
+
+    def _index(self, shard: int) -> np.ndarray:
+        import google_crc32c
+
+        index = self.indexes.get(shard)
+        if index is None:
+            file = self._file(shard)
+            try:
+                with open(file, "rb") as f:
+                    f.seek(-(16 * self.per_shard + 4), os.SEEK_END)
+                    raw = f.read()
+            except FileNotFoundError:
+                raise Car1InputError(f"{file}: shard file missing (store damaged); prepare the store again") from None
+            if google_crc32c.value(raw[:-4]) != int.from_bytes(raw[-4:], "little"):
+                raise Car1InputError(f"{file}: shard index checksum mismatch (corrupt store)")
+            index = self.indexes[shard] = np.frombuffer(raw[:-4], dtype="<u8").reshape(self.per_shard, 2)
+        return index
+
+    def row(self, row: int) -> np.ndarray:
+        if not self.direct:
+            return np.asarray(self.array[row])
+        import google_crc32c
+        from numcodecs import Zstd
+
+        shard, k = divmod(int(row), self.per_shard)
+        offset, nbytes = (int(v) for v in self._index(shard)[k])
+        if offset == 2**64 - 1:
+            return np.full(self.shape[1:], self.fill, dtype=self.dtype)
+        file = self._file(shard)
+        with open(file, "rb") as f:
+            chunk = os.pread(f.fileno(), nbytes, offset)
+        if google_crc32c.value(chunk[:-4]) != int.from_bytes(chunk[-4:], "little"):
+            raise Car1InputError(f"{file}: chunk {k} checksum mismatch (corrupt store)")
+        return np.frombuffer(Zstd().decode(chunk[:-4]), dtype=self.dtype.newbyteorder("<")).reshape(self.shape[1:])
+
+
 class _LayoutNotHandled(Exception):
     pass
 
 
-def _read_shards(path: Path, array: Any) -> np.ndarray:
-    import google_crc32c
-    from numcodecs import Zstd
+def _check_layout(array: Any) -> None:
+    """Raise _LayoutNotHandled unless the array has the layout prepare writes."""
     from zarr.codecs import BytesCodec, Crc32cCodec, ShardingCodec, ZstdCodec
 
     meta = array.metadata
@@ -88,6 +146,16 @@ def _read_shards(path: Path, array: Any) -> np.ndarray:
             or shard_shape[1:] != shape[1:] or getattr(meta.chunk_key_encoding, "separator", None) != "/"
             or np.dtype(meta.dtype.to_native_dtype()).byteorder == ">"):
         raise _LayoutNotHandled
+
+
+def _read_shards(path: Path, array: Any) -> np.ndarray:
+    import google_crc32c
+    from numcodecs import Zstd
+
+    _check_layout(array)
+    meta = array.metadata
+    shape = tuple(meta.shape)
+    shard_shape = tuple(meta.chunk_grid.chunk_shape)
     dtype = np.dtype(meta.dtype.to_native_dtype())
     out = np.full(shape, meta.fill_value, dtype=dtype)
     per_shard = shard_shape[0]
@@ -207,6 +275,7 @@ class Car1Dataset(Dataset):
         self.rows = rows
         self._group: Any = None
         self._arrays: dict[str, Any] = {}
+        self._readers: dict[str, ShardRowReader] = {}
         self._arrays_pid = -1
 
     # ------------------------------------------------------------------ plumbing
@@ -220,18 +289,26 @@ class Car1Dataset(Dataset):
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
-        state["_group"], state["_arrays"], state["_arrays_pid"] = None, {}, -1  # zarr handles never cross processes
+        state["_group"], state["_arrays"], state["_readers"], state["_arrays_pid"] = None, {}, {}, -1  # zarr handles never cross processes
         return state
 
     def _array(self, name: str) -> Any:
         """A zarr array of the store, opened once per process (each open reads metadata: ~ms)."""
         if self._arrays_pid != os.getpid():
             self._group = open_store(self.store_path)
-            self._arrays, self._arrays_pid = {}, os.getpid()
+            self._arrays, self._readers, self._arrays_pid = {}, {}, os.getpid()
         array = self._arrays.get(name)
         if array is None:
             array = self._arrays[name] = self._group[name]
         return array
+
+    def _row(self, name: str, row: int) -> np.ndarray:
+        """One sample of a store array, read directly from its shard (see ShardRowReader)."""
+        array = self._array(name)  # also resets the per-process caches after a fork
+        reader = self._readers.get(name)
+        if reader is None:
+            reader = self._readers[name] = ShardRowReader(self.store_path, name, array)
+        return reader.row(row)
 
     def rng(self, index: int, epoch: int) -> np.random.Generator:
         """The sample's own generator: depends only on (seed, epoch, index)."""
@@ -266,7 +343,7 @@ class Car1Dataset(Dataset):
 
         # images: one read for all six, sliced to the longest JPEG of this sample
         sizes = tables.jpeg_size[row]
-        blobs = self._array("camera/jpeg")[row, :, : int(sizes.max())]
+        blobs = self._row("camera/jpeg", row)
         images = np.empty((len(CAMERA_ORDER), 3, fh, fw), dtype=np.float32)
         transforms = np.empty((len(CAMERA_ORDER), 3, 3), dtype=np.float64)
         for cam, params in enumerate(image_params):
@@ -291,7 +368,7 @@ class Car1Dataset(Dataset):
         identity = np.array_equal(M, np.eye(4))
         for grid in LABEL_GRIDS:
             if identity:  # the stored maps are these labels exactly; reading is one call
-                target, valid = labels_from_visibility_map(np.asarray(self._array(f"bev/visibility_{grid.name}")[row]))
+                target, valid = labels_from_visibility_map(self._row(f"bev/visibility_{grid.name}", row))
             else:
                 target, valid = self.rasterise_labels(row, M, grid)
             sample[f"target_{grid.name}"] = target[None]
@@ -305,7 +382,7 @@ class Car1Dataset(Dataset):
         (the stored radar/features are exactly that; tests check it): cheaper than a second
         zarr call per sample."""
         count = int(self.tables.radar_count[row])
-        points = np.asarray(self._array("radar/points")[row, :count])
+        points = self._row("radar/points", row)[:count]
         keep = radar_keep_mask(points[:, _COLUMN["invalid_state"]], points[:, _COLUMN["dyn_prop"]],
                                points[:, _COLUMN["ambig_state"]], self.radar_filter)
         points = points[keep]

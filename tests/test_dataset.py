@@ -344,6 +344,27 @@ def test_direct_shard_reader_equals_zarr_and_checks_crc(store, group, tmp_path) 
         Car1Dataset(copy)
 
 
+def test_row_reader_equals_zarr_and_checks_crc(store, group, tmp_path) -> None:
+    from car1_data.dataset import ShardRowReader
+
+    for name in ("camera/jpeg", "radar/points", "bev/visibility_200", "bev/visibility_256"):
+        reader = ShardRowReader(store, name, group[name])
+        assert reader.direct, name
+        for row in (0, 3, group[name].shape[0] - 1):
+            np.testing.assert_array_equal(reader.row(row), group[name][row], err_msg=name)
+    copy = tmp_path / "rows.zarr"
+    shutil.copytree(store, copy)
+    shard = copy / "radar" / "points" / "c" / "0" / "0" / "0"
+    blob = bytearray(shard.read_bytes())
+    blob[10] ^= 0xFF  # inside the first chunk
+    shard.write_bytes(bytes(blob))
+    import zarr
+
+    damaged = ShardRowReader(copy, "radar/points", zarr.open_group(str(copy), mode="r")["radar/points"])
+    with pytest.raises(Car1InputError, match="checksum"):
+        damaged.row(0)
+
+
 def test_collate_offsets_with_an_empty_sample() -> None:
     def fake(n_points: int, token: str) -> dict:
         sample = {"images": np.zeros((6, 3, 4, 8), np.float32), "intrinsics": np.zeros((6, 3, 3), np.float32),
