@@ -254,7 +254,7 @@ def main() -> None:
         f"{', '.join(f'{v:.0f}' for v in rss)}.\n"
         f"- Same samples: the first sample's network images from the two loaders differ by {image_difference:.1f} "
         "grey levels on average (PIL bicubic resize + separate rotate vs one bilinear warp from the stored image).\n"
-        "- Per sample car1 makes 2 zarr reads (the 6 JPEGs in one call, the radar points; features are encoded from them); "
+        "- Per sample car1 makes 2 reads straight from the shard files (the 6 JPEGs in one chunk, the radar points; features are encoded from them); "
         "labels are re-rasterised from the footprints held in memory."
     )
     print(markdown)
