@@ -380,7 +380,7 @@ class Car1Dataset(Dataset):
 
         Features are encoded from the kept points with prepare's own ``encode_radar_features``
         (the stored radar/features are exactly that; tests check it): cheaper than a second
-        zarr call per sample."""
+        read per sample."""
         count = int(self.tables.radar_count[row])
         points = self._row("radar/points", row)[:count]
         keep = radar_keep_mask(points[:, _COLUMN["invalid_state"]], points[:, _COLUMN["dyn_prop"]],
