@@ -92,6 +92,19 @@ def test_numeric_arrays_read_by_tensorstore(stores):
         np.testing.assert_array_equal(theirs, omc[name][:], err_msg=name)
 
 
+def _devkit_multisweep_in_ref(nusc, rec, channel: str, nsweeps: int, lidar_cs: dict):
+    """The devkit's accumulated sweeps (LIDAR_TOP sensor frame at t_ref) moved into ref (ego at
+    t_ref) with pyquaternion: (points (18, n), xyz in ref (n, 3), time lags (n,))."""
+    pc, times = RadarPointCloud.from_file_multisweep(nusc, rec, channel, "LIDAR_TOP", nsweeps=nsweeps, min_distance=1.0)
+    xyz = np.array([Quaternion(lidar_cs["rotation"]).rotate(p) for p in pc.points[:3].T]).reshape(-1, 3)
+    return pc.points, xyz + np.array(lidar_cs["translation"]), times[0]
+
+
+def _assert_positions_equal(ours: np.ndarray, xyz: np.ndarray) -> None:
+    assert len(ours) == len(xyz)
+    np.testing.assert_allclose(ours[:, :3], xyz, rtol=0, atol=2e-5 * max(1.0, np.abs(xyz).max(initial=0.0)))
+
+
 def test_radar_xyz_equal_devkit_multisweep_moved_into_ref(stores, real_nusc, devkit_filters_disabled):
     _, raw = stores
     checked = 0
@@ -102,16 +115,12 @@ def test_radar_xyz_equal_devkit_multisweep_moved_into_ref(stores, real_nusc, dev
         n = int(raw["radar/count"][s])
         points = raw["radar/points"][s][:n]
         for sensor, channel in enumerate(RADAR_ORDER):
-            pc, _ = RadarPointCloud.from_file_multisweep(real_nusc, rec, channel, "LIDAR_TOP", nsweeps=1, min_distance=1.0)
-            # devkit result is in the LIDAR_TOP sensor frame at t_ref: move it into ref (ego at t_ref)
-            xyz = np.array([Quaternion(lidar_cs["rotation"]).rotate(p) for p in pc.points[:3].T]).reshape(-1, 3)
-            xyz = xyz + np.array(lidar_cs["translation"])
+            devkit, xyz, _ = _devkit_multisweep_in_ref(real_nusc, rec, channel, 1, lidar_cs)
             ours = points[points[:, COL["sensor"]] == sensor]
-            assert len(ours) == pc.nbr_points()
-            np.testing.assert_allclose(ours[:, :3], xyz, rtol=0, atol=2e-5 * max(1.0, np.abs(xyz).max()))
-            np.testing.assert_array_equal(ours[:, COL["rcs"]], pc.points[5].astype(np.float32))
-            np.testing.assert_array_equal(ours[:, COL["dyn_prop"]], pc.points[3])
-            np.testing.assert_array_equal(ours[:, COL["invalid_state"]], pc.points[14])
+            _assert_positions_equal(ours, xyz)
+            np.testing.assert_array_equal(ours[:, COL["rcs"]], devkit[5].astype(np.float32))
+            np.testing.assert_array_equal(ours[:, COL["dyn_prop"]], devkit[3])
+            np.testing.assert_array_equal(ours[:, COL["invalid_state"]], devkit[14])
             checked += len(ours)
         assert (points[n:] == 0).all() if n < len(points) else True
         assert (raw["radar/points"][s][n:] == 0).all()
@@ -440,13 +449,10 @@ def test_seven_sweeps_equal_devkit_multisweep_with_rotated_velocities(synth_stor
         n = int(raw["radar/count"][s])
         points = raw["radar/points"][s][:n]
         for sensor, channel in enumerate(RADAR_ORDER):
-            pc, times = RadarPointCloud.from_file_multisweep(synth_nusc, rec, channel, "LIDAR_TOP", nsweeps=7, min_distance=1.0)
-            xyz = np.array([Quaternion(lidar_cs["rotation"]).rotate(p) for p in pc.points[:3].T]).reshape(-1, 3)
-            xyz = xyz + np.array(lidar_cs["translation"])
+            _, xyz, times = _devkit_multisweep_in_ref(synth_nusc, rec, channel, 7, lidar_cs)
             ours = points[points[:, COL["sensor"]] == sensor]
-            assert len(ours) == pc.nbr_points()
-            np.testing.assert_allclose(ours[:, :3], xyz, rtol=0, atol=2e-5 * max(1.0, np.abs(xyz).max()))
-            np.testing.assert_allclose(ours[:, COL["dt"]], times[0], atol=1e-6)
+            _assert_positions_equal(ours, xyz)
+            np.testing.assert_allclose(ours[:, COL["dt"]], times, atol=1e-6)
             # velocities: rotated by each sweep's own sensor -> ref rotation (quaternion algebra)
             sd = synth_nusc.get("sample_data", rec["data"][channel])
             for k in range(int(sweeps[s, sensor])):
