@@ -43,7 +43,7 @@ from car1_data.errors import Car1InputError
 from car1_data.images import encode_jpeg, load_resized, resize_matrix, stored_image_size
 from car1_data.labels import box_footprints, rasterise_vehicle_labels, vehicle_mask
 from car1_data.nuscenes_index import NuScenesIndex, SampleInfo, build_index, open_nuscenes
-from car1_data.radar_accumulate import accumulate_radar, encode_radar_features
+from car1_data.radar_accumulate import MissingSweepError, accumulate_radar, encode_radar_features
 from car1_data.radar_pcd import RadarPcdError
 from car1_data.store import (
     GRIDS_STORED,
@@ -381,11 +381,7 @@ def _check_missing_sweeps(index: NuScenesIndex, options: PrepareOptions) -> None
         for chain in sample.radars:
             for sweep in chain[1: options.radar_sweeps]:
                 if not os.path.exists(sweep.path):
-                    raise Car1InputError(
-                        f"radar sweep file {sweep.path} is missing (sample {sample.token}); download the radar sweeps "
-                        f"(sweeps/RADAR_*), or run with --missing-sweeps skip (use the sweeps that exist; the store "
-                        f"records how many each radar had) or --radar-sweeps 1 (key frames only)"
-                    )
+                    raise MissingSweepError(sweep.path, sample.token)
 
 
 def _existing_store_state(path: Path, options: PrepareOptions) -> str:
@@ -417,8 +413,6 @@ def prepare_split(index: NuScenesIndex, options: PrepareOptions) -> PrepareSumma
     state = _existing_store_state(path, options)
     layout = build_layout(index, options)
     if state == "complete":
-        import zarr
-
         meta = read_car1_attrs(path)
         shutil.rmtree(progress_dir, ignore_errors=True)
         return PrepareSummary(options.split, str(path), meta["num_valid"], meta["skipped"], directory_bytes(path),

@@ -34,6 +34,13 @@ COLUMN = {name: k for k, name in enumerate(RADAR_POINT_COLUMNS)}
 class MissingSweepError(Car1InputError):
     """A radar sweep file listed in sample_data is not on disk."""
 
+    def __init__(self, path: str, sample_token: str | None = None):
+        where = f" (sample {sample_token})" if sample_token else ""
+        super().__init__(
+            f"radar sweep file {path} is missing{where}; download the radar sweeps (sweeps/RADAR_*), or run with "
+            f"--missing-sweeps skip (use the sweeps that exist; the store records how many each radar had) "
+            f"or --radar-sweeps 1 (key frames only)")
+
 
 @dataclass(frozen=True)
 class AccumulatedRadar:
@@ -96,11 +103,7 @@ def accumulate_radar(
             if sweep_index > 0 and not os.path.exists(sweep.path):
                 if missing_sweeps == "skip":
                     break
-                raise MissingSweepError(
-                    f"radar sweep file {sweep.path} is missing (this dataroot seems to lack sweeps/); "
-                    f"download the radar sweeps, or run with --missing-sweeps skip (use the sweeps that exist) "
-                    f"or --radar-sweeps 1 (key frames only)"
-                )
+                raise MissingSweepError(sweep.path)
             points = read(sweep.path)
             if len(points) > RADAR_MAX_POINTS_PER_SWEEP:
                 raise RadarPcdError(
