@@ -55,6 +55,7 @@ def geometry_probe(cache: Path, input_scale: float, steps: int = 300) -> dict[st
 
     from car1_data.conventions import GRID_256
     from car1_model.geometry import ego_to_pixel_matrices, voxel_centres
+    from car1_model.image_backbone import normalise_images
     from car1_model.train import build_loader
     from car1_model.view_transform import lift_to_voxels
 
@@ -66,7 +67,7 @@ def geometry_probe(cache: Path, input_scale: float, steps: int = 300) -> dict[st
                               workers=0, seed=0, radar_filter="devkit", input_scale=input_scale)
         xs, ys, vs = [], [], []
         for batch in loader:
-            images = batch["images"][0]
+            images = normalise_images(batch["images"][0])
             colours = torch.nn.functional.avg_pool2d(images, 4).unsqueeze(0)
             cam_to_ego = batch["cam_to_ego"][:, [1, 2, 3, 4, 5, 0]] if wrong else batch["cam_to_ego"]
             ego_to_cam, pixel = ego_to_pixel_matrices(batch["intrinsics"], batch["image_transform"], cam_to_ego)

@@ -7,12 +7,14 @@ Side by side in one run, on the same samples (the first ``--samples`` of the v1.
 store, prepared with --radar-sweeps 1 when --store is not given) and the same augmentation
 draws (each sample's generator from car1's dataset):
 
-1. car1's loader, train augmentations, 0 / 1 / 2 workers (best of 2 epochs after a warm-up epoch);
+1. car1's loader, train augmentations, uint8 images (what car1 train loads) with 0 / 1 / 2
+   workers and float32 normalised images with 0 / 2 workers (best of 2 epochs after a warm-up);
 2. a devkit on-the-fly loader making the same sample from the raw dataroot the way
    SimpleBEV- / bevradar-style projects do: PIL decode of the 1600x900 JPEG, resize, crop,
    flip, rotate; ``RadarPointCloud.from_file_multisweep`` per radar; ``get_boxes`` moved to
    the ego frame; labels rasterised (0 and 2 workers);
-3. the bound: decoding the sample's 6 stored JPEGs alone (bytes already in memory, one core).
+3. the bound: decoding the sample's 6 stored JPEGs alone (bytes already in memory, one core),
+   with car1's decoder and with cv2.imdecode.
 
 Also worker RSS after each of ``--rss-epochs`` epochs (2 persistent workers). Writes its
 section of docs/benchmarks.md; timings come from this machine only.
@@ -53,7 +55,7 @@ from car1_data.conventions import (
     REF_CHANNEL,
     transform_from_record,
 )
-from car1_data.dataset import Car1Dataset
+from car1_data.dataset import IMAGE_DTYPES, Car1Dataset
 from car1_data.loader import collate, make_loader, worker_init
 
 REPO = Path(__file__).resolve().parents[1]
@@ -150,20 +152,28 @@ def children_rss_mb() -> float:
     return total
 
 
-def jpeg_bound_seconds(dataset: Car1Dataset, repeats: int = 2) -> float:
-    """Seconds to decode every sample's 6 stored JPEGs, bytes already in memory."""
+def jpeg_bound_seconds(dataset: Car1Dataset, decoder: str, repeats: int = 2) -> float:
+    """Seconds to decode every sample's 6 stored JPEGs, bytes already in memory: with car1's
+    decoder (simplejpeg into a reused buffer) or with cv2.imdecode."""
+    import simplejpeg
+
     jpeg = dataset._array("camera/jpeg")
     blobs = []
     for row in dataset.rows:
         sizes = dataset.tables.jpeg_size[row]
         data = np.asarray(jpeg[int(row), :, : int(sizes.max())])
         blobs.append([data[k, : sizes[k]].copy() for k in range(6)])
+    w, h = (int(v) for v in dataset.tables.image_size[dataset.rows[0], 0])
+    buffer = np.empty((h, w, 3), np.uint8)
     best = float("inf")
     for _ in range(repeats):
         start = time.perf_counter()
         for sample in blobs:
             for blob in sample:
-                cv2.imdecode(blob, cv2.IMREAD_COLOR)
+                if decoder == "car1":
+                    simplejpeg.decode_jpeg(blob, "RGB", buffer=buffer)
+                else:
+                    cv2.imdecode(blob, cv2.IMREAD_COLOR)
         best = min(best, time.perf_counter() - start)
     return best
 
@@ -190,14 +200,16 @@ def main() -> None:
     cv2.setNumThreads(1)  # in-process runs use one core, as each worker does
     torch.set_num_threads(1)
     store = ensure_store(args.dataroot, args.store)
-    dataset = Car1Dataset(store, augment=True, seed=0, sample_indices=range(args.samples))
+    datasets = {dtype: Car1Dataset(store, augment=True, seed=0, sample_indices=range(args.samples), image_dtype=dtype)
+                for dtype in IMAGE_DTYPES}
+    dataset = datasets["uint8"]  # the trainer's format
     n = len(dataset)
 
-    ours = {}
-    for workers in (0, 1, 2):
-        loader = make_loader(dataset, args.batch_size, shuffle=False, num_workers=workers, pin_memory=False)
+    ours: dict[tuple[str, int], float] = {}
+    for dtype, workers in (("uint8", 0), ("uint8", 1), ("uint8", 2), ("float32", 0), ("float32", 2)):
+        loader = make_loader(datasets[dtype], args.batch_size, shuffle=False, num_workers=workers, pin_memory=False)
         epoch_seconds(loader, 0)  # warm-up: worker start, page cache
-        ours[workers] = n / min(epoch_seconds(loader, 1), epoch_seconds(loader, 2))
+        ours[dtype, workers] = n / min(epoch_seconds(loader, 1), epoch_seconds(loader, 2))
         del loader
 
     # before the devkit is loaded: workers forked from a process holding its tables would
@@ -221,20 +233,24 @@ def main() -> None:
         devkit[workers] = n / epoch_seconds(loader, 1)
         del loader
 
-    bound = n / jpeg_bound_seconds(dataset)
+    bound = n / jpeg_bound_seconds(dataset, "car1")
+    bound_cv2 = n / jpeg_bound_seconds(dataset, "cv2")
     # the two loaders make the same images: mean |difference| (0..255) on the first sample
-    ours_images = dataset[(1, 0)]["images"]
+    ours_images = datasets["float32"][(1, 0)]["images"]
     devkit_images = DevkitOnTheFlyDataset(nusc, dataset, epoch=1)[0]["images"]
     image_difference = float(np.mean(np.abs(ours_images - devkit_images) * np.asarray(IMAGENET_STD)[:, None, None])) * 255
 
     load = os.getloadavg()[0]
     rows = [
-        ("car1 loader, 0 workers (in process)", ours[0]),
-        ("car1 loader, 1 worker", ours[1]),
-        ("car1 loader, 2 workers", ours[2]),
-        ("devkit on-the-fly, 0 workers", devkit[0]),
-        ("devkit on-the-fly, 2 workers", devkit[2]),
-        ("bound: decode the 6 stored JPEGs only (1 core)", bound),
+        ("car1 loader, uint8 images, 0 workers (in process)", ours["uint8", 0]),
+        ("car1 loader, uint8 images, 1 worker", ours["uint8", 1]),
+        ("car1 loader, uint8 images, 2 workers", ours["uint8", 2]),
+        ("car1 loader, float32 normalised images, 0 workers", ours["float32", 0]),
+        ("car1 loader, float32 normalised images, 2 workers", ours["float32", 2]),
+        ("devkit on-the-fly (float32 normalised), 0 workers", devkit[0]),
+        ("devkit on-the-fly (float32 normalised), 2 workers", devkit[2]),
+        ("bound: decode the 6 stored JPEGs only, car1's decoder (1 core)", bound),
+        ("bound: the same with cv2.imdecode (1 core)", bound_cv2),
     ]
     table = "\n".join(f"| {name} | {rate:.2f} | {1e3 / rate:.0f} | {rate / devkit[0]:.1f}x |" for name, rate in rows)
     markdown = (
@@ -242,20 +258,27 @@ def main() -> None:
         f"`bench/bench_loader.py`: the first {n} samples of the v1.0-mini val store (--radar-sweeps 1, images stored "
         f"at 0.625, 1000x562), train augmentations (CaR1's: resize 0.47-0.625, crop 320x800, flip, ±5.4°; BEV ±45°, "
         f"0.9-1.1, flips, N(0, 0.5 m)), batch {args.batch_size}; both loaders make the same samples with the same "
-        f"augmentation draws; after a warm-up epoch, car1 best of 2 epochs, devkit 1 epoch, bound best of 2 passes. {machine_line()}; load average {load:.1f} at the end "
-        "(the machine is shared: figures are from one run, read the ratios).\n\n"
+        f"augmentation draws; after a warm-up epoch, car1 best of 2 epochs, devkit 1 epoch, bound best of 2 passes. "
+        f"{machine_line()}; load average {load:.1f} at the end (figures are from one run, read the ratios).\n\n"
         "| loader | samples/s | ms/sample | vs devkit, 0 workers |\n| --- | --- | --- | --- |\n"
         f"{table}\n\n"
-        f"- car1 vs devkit at the same worker count: {ours[0] / devkit[0]:.1f}x (0 workers), {ours[2] / devkit[2]:.1f}x "
-        f"(2 workers); car1 with 2 workers vs the devkit in process: {ours[2] / devkit[0]:.1f}x (goal: at least 10x).\n"
-        f"- car1 in one process vs the JPEG bound on one core: {bound / ours[0]:.2f}x the bound's time per sample "
-        f"(goal: within 2x).\n"
+        f"- car1 (uint8, as `car1 train` loads) vs devkit at the same worker count: {ours['uint8', 0] / devkit[0]:.1f}x "
+        f"(0 workers), {ours['uint8', 2] / devkit[2]:.1f}x (2 workers) (goal: at least 10x). With float32 normalised "
+        f"images made on the CPU: {ours['float32', 0] / devkit[0]:.1f}x and {ours['float32', 2] / devkit[2]:.1f}x.\n"
+        f"- car1 in one process vs the JPEG bound on one core: {bound / ours['uint8', 0]:.2f}x the bound's time per "
+        f"sample with uint8 images, {bound / ours['float32', 0]:.2f}x with float32 (goal: within 2x). The bound "
+        "decodes with car1's own decoder (libjpeg-turbo via simplejpeg, into a reused buffer), the tightest one here; "
+        f"against cv2.imdecode the ratios are {bound_cv2 / ours['uint8', 0]:.2f}x and {bound_cv2 / ours['float32', 0]:.2f}x.\n"
+        "- uint8 images are what `car1 train` and `car1 eval` load: the model normalises them on its device "
+        "(`normalise_images`, equal to the CPU normalisation within 2e-6, tested), and a batch is 4x smaller to "
+        "collate, pass between processes, pin and copy.\n"
         f"- Worker RSS (2 persistent workers, summed, MB) after each of {args.rss_epochs} epochs: "
         f"{', '.join(f'{v:.0f}' for v in rss)}.\n"
         f"- Same samples: the first sample's network images from the two loaders differ by {image_difference:.1f} "
         "grey levels on average (PIL bicubic resize + separate rotate vs one bilinear warp from the stored image).\n"
-        "- Per sample car1 makes 2 reads straight from the shard files (the 6 JPEGs in one chunk, the radar points; features are encoded from them); "
-        "labels are re-rasterised from the footprints held in memory."
+        "- Per sample car1 makes 2 reads straight from the shard files (the 6 JPEGs in one chunk, the radar points; "
+        "features are encoded from them), decodes and warps each image into reused per-process buffers; labels are "
+        "re-rasterised from the footprints held in memory."
     )
     print(markdown)
     write_section("loader", markdown)

@@ -165,10 +165,12 @@ def image_pixel_transform(params: ImageAugParams, stored_size: tuple[int, int],
     return rotation @ flip @ crop @ original_to_resized @ stored_to_original
 
 
-def warp_image(image: np.ndarray, A: np.ndarray, final_size: tuple[int, int]) -> np.ndarray:
+def warp_image(image: np.ndarray, A: np.ndarray, final_size: tuple[int, int], out: np.ndarray | None = None) -> np.ndarray:
     """The network input: ``image`` warped by A in one bilinear pass; outside the image is
-    black (0), as CaR1's PIL crop pads. OpenCV's warp uses pixel centres at integers too."""
-    return cv2.warpAffine(image, np.ascontiguousarray(A[:2], dtype=np.float64), tuple(final_size),
+    black (0), as CaR1's PIL crop pads. OpenCV's warp uses pixel centres at integers too.
+    ``out`` (H, W, C) of the image's dtype is written in place when given (a reused buffer
+    saves the page faults of a fresh one: ~35 % of the warp's time)."""
+    return cv2.warpAffine(image, np.ascontiguousarray(A[:2], dtype=np.float64), tuple(final_size), dst=out,
                           flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
@@ -176,12 +178,17 @@ _NORM_SCALE = tuple(1.0 / (255.0 * s) for s in IMAGENET_STD)
 _NORM_OFFSET = tuple(-m / s for m, s in zip(IMAGENET_MEAN, IMAGENET_STD))
 
 
-def normalise_bgr_into(image_bgr: np.ndarray, out: np.ndarray) -> None:
-    """Write an (H, W, 3) BGR uint8 image into ``out`` (3, H, W) float32 as ImageNet-normalised
-    RGB. One OpenCV pass per channel (about 6x faster than numpy's broadcast and transpose)."""
+def normalise_rgb_into(image_rgb: np.ndarray, out: np.ndarray) -> None:
+    """Write an (H, W, 3) RGB uint8 image into ``out`` (3, H, W) float32, ImageNet-normalised.
+    One OpenCV pass per channel (about 6x faster than numpy's broadcast and transpose)."""
     for c in range(3):
-        plane = cv2.extractChannel(image_bgr, 2 - c)  # RGB channel c is BGR channel 2 - c
+        plane = cv2.extractChannel(image_rgb, c)
         cv2.addWeighted(plane, _NORM_SCALE[c], plane, 0.0, _NORM_OFFSET[c], dst=out[c], dtype=cv2.CV_32F)
+
+
+def planes_into(image_rgb: np.ndarray, out: np.ndarray) -> None:
+    """Write an (H, W, 3) uint8 image into ``out`` (3, H, W) uint8 (HWC -> CHW, one pass)."""
+    cv2.split(image_rgb, [out[0], out[1], out[2]])
 
 
 def denormalise_to_rgb(image: np.ndarray) -> np.ndarray:

@@ -22,8 +22,8 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Sequence
 
-import cv2
 import numpy as np
+import simplejpeg
 from torch.utils.data import Dataset
 
 from car1_data.augment import (
@@ -36,7 +36,8 @@ from car1_data.augment import (
     eval_image_augmentation,
     image_pixel_transform,
     labels_from_visibility_map,
-    normalise_bgr_into,
+    normalise_rgb_into,
+    planes_into,
     sample_bev_augmentation,
     sample_image_augmentation,
     transform_cameras,
@@ -51,6 +52,9 @@ from car1_data.radar_pcd import RadarFilter, radar_filter_by_name, radar_keep_ma
 from car1_data.store import decode_token, open_store
 
 LABEL_GRIDS: tuple[BevGrid, ...] = (GRID_200, GRID_256)
+# "float32": ImageNet-normalised RGB, ready for the network; "uint8": RGB 0..255, 4x fewer
+# bytes to collate, pin and copy; the network normalises it on its device (CaR1.forward).
+IMAGE_DTYPES: tuple[str, ...] = ("float32", "uint8")
 _COLUMN = {name: k for k, name in enumerate(RADAR_POINT_COLUMNS)}
 
 
@@ -247,8 +251,12 @@ class Car1Dataset(Dataset):
 
     def __init__(self, store_path: str | Path, augment: bool = False, *, image_aug: ImageAugConfig = ImageAugConfig(),
                  bev_aug: BevAugConfig = BevAugConfig(), radar_filter: str | RadarFilter = "devkit",
-                 max_radar_points: int | None = None, seed: int = 0, sample_indices: Sequence[int] | None = None):
+                 max_radar_points: int | None = None, seed: int = 0, sample_indices: Sequence[int] | None = None,
+                 image_dtype: str = "float32"):
         self.store_path = str(store_path)
+        if image_dtype not in IMAGE_DTYPES:
+            raise Car1InputError(f"image_dtype {image_dtype!r}: choose one of {', '.join(IMAGE_DTYPES)}")
+        self.image_dtype = image_dtype
         self.augment = bool(augment)
         image_aug.validate()
         bev_aug.validate()
@@ -276,6 +284,7 @@ class Car1Dataset(Dataset):
         self._group: Any = None
         self._arrays: dict[str, Any] = {}
         self._readers: dict[str, ShardRowReader] = {}
+        self._scratch: dict[str, np.ndarray] = {}
         self._arrays_pid = -1
 
     # ------------------------------------------------------------------ plumbing
@@ -289,14 +298,15 @@ class Car1Dataset(Dataset):
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
-        state["_group"], state["_arrays"], state["_readers"], state["_arrays_pid"] = None, {}, {}, -1  # zarr handles never cross processes
+        # zarr handles and scratch buffers never cross processes
+        state["_group"], state["_arrays"], state["_readers"], state["_scratch"], state["_arrays_pid"] = None, {}, {}, {}, -1
         return state
 
     def _array(self, name: str) -> Any:
         """A zarr array of the store, opened once per process (each open reads metadata: ~ms)."""
         if self._arrays_pid != os.getpid():
             self._group = open_store(self.store_path)
-            self._arrays, self._readers, self._arrays_pid = {}, {}, os.getpid()
+            self._arrays, self._readers, self._scratch, self._arrays_pid = {}, {}, {}, os.getpid()
         array = self._arrays.get(name)
         if array is None:
             array = self._arrays[name] = self._group[name]
@@ -309,6 +319,25 @@ class Car1Dataset(Dataset):
         if reader is None:
             reader = self._readers[name] = ShardRowReader(self.store_path, name, array)
         return reader.row(row)
+
+    def _buffer(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """A per-process uint8 scratch array, reused from sample to sample: a fresh multi-MB
+        array costs its page faults on every sample (a third of a warp's time)."""
+        buffer = self._scratch.get(name)
+        if buffer is None or buffer.shape != shape:
+            buffer = self._scratch[name] = np.empty(shape, dtype=np.uint8)
+        return buffer
+
+    def decode_image(self, blob: np.ndarray, row: int, cam: int) -> np.ndarray:
+        """A stored JPEG -> (h, w, 3) RGB uint8, decoded into this process's scratch buffer
+        (valid until the next call). libjpeg-turbo via simplejpeg: the same pixels as
+        cv2.imdecode, straight into a reused buffer and in RGB."""
+        w, h = (int(v) for v in self.tables.image_size[row, cam])
+        try:
+            return simplejpeg.decode_jpeg(blob, "RGB", buffer=self._buffer("decoded", (h, w, 3)))
+        except ValueError as err:
+            raise Car1InputError(f"{self.store_path}: camera/jpeg row {row} camera {CAMERA_ORDER[cam]} "
+                                 f"cannot be decoded ({err}); run car1 inspect --verify on the store") from None
 
     def rng(self, index: int, epoch: int) -> np.random.Generator:
         """The sample's own generator: depends only on (seed, epoch, index)."""
@@ -344,14 +373,17 @@ class Car1Dataset(Dataset):
         # images: one read for all six, sliced to the longest JPEG of this sample
         sizes = tables.jpeg_size[row]
         blobs = self._row("camera/jpeg", row)
-        images = np.empty((len(CAMERA_ORDER), 3, fh, fw), dtype=np.float32)
+        images = np.empty((len(CAMERA_ORDER), 3, fh, fw), dtype=self.image_dtype)
         transforms = np.empty((len(CAMERA_ORDER), 3, 3), dtype=np.float64)
+        warped = self._buffer("warped", (fh, fw, 3))
         for cam, params in enumerate(image_params):
-            stored = cv2.imdecode(blobs[cam, : sizes[cam]], cv2.IMREAD_COLOR)
-            if stored is None:
-                raise Car1InputError(f"{self.store_path}: camera/jpeg row {row} camera {CAMERA_ORDER[cam]} cannot be decoded")
+            stored = self.decode_image(blobs[cam, : sizes[cam]], row, cam)
             transforms[cam] = image_pixel_transform(params, (stored.shape[1], stored.shape[0]))
-            normalise_bgr_into(warp_image(stored, transforms[cam], (fw, fh)), images[cam])
+            warp_image(stored, transforms[cam], (fw, fh), out=warped)
+            if self.image_dtype == "uint8":
+                planes_into(warped, images[cam])
+            else:
+                normalise_rgb_into(warped, images[cam])
 
         points, features = self.radar(row, rng)
         points, features = transform_radar(points, features, M)

@@ -3,7 +3,8 @@ U-Net, heads at the 200 grid.
 
 Batch contract (what the loader of issue 5 produces; B samples, cameras in ``CAMERA_ORDER``)
 ------------------------------------------------------------------------------------------
-``images``          float32 (B, 6, 3, H, W), ImageNet-normalised; H and W multiples of 32.
+``images``          (B, 6, 3, H, W), H and W multiples of 32: float32 ImageNet-normalised RGB, or
+                    uint8 RGB 0..255 (normalised here, on the model's device: the trainer's way).
 ``intrinsics``      (B, 6, 3, 3) K of each image as stored (before image augmentation).
 ``image_transform`` (B, 6, 3, 3) A: stored-image pixel -> network-input pixel (the image
                     augmentation). The network projects with A @ K; integer pixel coordinates
@@ -40,7 +41,7 @@ from .config import CaR1Config, config_from_dict, config_to_dict, preset
 from .deformable_attention import DeformableEncoder
 from .fusion import AdaptiveFusion
 from .heads import LogitHead, SegmentationHead
-from .image_backbone import ImageBackbone
+from .image_backbone import ImageBackbone, normalise_images
 from .radar_bev import RadarBranch
 from .unet import AttentionUNet
 from .view_transform import ViewTransform
@@ -59,6 +60,8 @@ class CameraBranch(nn.Module):
         b, n_cam, _, h, w = images.shape
         if n_cam != len(CAMERA_ORDER):
             raise ValueError(f"expected {len(CAMERA_ORDER)} cameras in CAMERA_ORDER, got {n_cam}")
+        if images.dtype == torch.uint8:
+            images = normalise_images(images)
         levels = self.deformable(self.backbone(images.flatten(0, 1)))
         return self.view(levels[0], intrinsics, image_transform, cam_to_ego, (h, w))
 
@@ -74,9 +77,9 @@ class CaR1(nn.Module):
             cfg.radar_bev.out_channels if cfg.uses_radar else None,
             cfg.fusion,
         )
-        self.aux_head = LogitHead(cfg.fusion.channels, cfg.head.aux_channels)
+        self.aux_head = LogitHead(cfg.fusion.channels, cfg.head.aux_channels, cfg.head.prior_probability)
         self.decoder = AttentionUNet(cfg.fusion.channels, cfg.unet)
-        self.head = SegmentationHead(cfg.unet.channels[0], cfg.head.channels)
+        self.head = SegmentationHead(cfg.unet.channels[0], cfg.head.channels, cfg.head.prior_probability)
 
     # The three stages are separate methods so benchmarks and tools can run them apart.
     def encode_camera(self, batch: dict[str, Any]) -> torch.Tensor:

@@ -8,11 +8,22 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from car1_data.conventions import IMAGENET_MEAN, IMAGENET_STD
 from car1_data.errors import Car1InputError
 
 from .config import ImageBackboneConfig
 
 EXPECTED_STRIDES = (8, 16, 32)
+
+
+def normalise_images(images: torch.Tensor) -> torch.Tensor:
+    """uint8 RGB (..., 3, H, W) -> float32 ImageNet-normalised, on the images' device (the
+    loader ships uint8: 4x fewer bytes to collate, pin and copy than float32)."""
+    if images.dtype != torch.uint8:
+        raise TypeError(f"normalise_images expects uint8 images, got {images.dtype}")
+    mean = torch.tensor(IMAGENET_MEAN, device=images.device).view(3, 1, 1) * 255.0
+    scale = 1.0 / (torch.tensor(IMAGENET_STD, device=images.device).view(3, 1, 1) * 255.0)
+    return (images.float() - mean) * scale
 
 
 def create_backbone(cfg: ImageBackboneConfig) -> nn.Module:

@@ -98,12 +98,13 @@ def image_aug_for_input_scale(scale: float) -> ImageAugConfig:
 def build_loader(path: Path, *, augment: bool, batch_size: int, shuffle: bool, drop_last: bool, workers: int,
                  seed: int, radar_filter: str, input_scale: float, limit: int | None = None, rank: int = 0,
                  world_size: int = 1):
-    """Dataset and loader over a store; ``limit`` keeps the first N valid samples."""
-    dataset = Car1Dataset(path, augment=augment, image_aug=image_aug_for_input_scale(input_scale),
-                          radar_filter=radar_filter, seed=seed)
+    """Dataset and loader over a store; ``limit`` keeps the first N valid samples. Images
+    come as uint8 (the model normalises them on its device)."""
+    options = dict(augment=augment, image_aug=image_aug_for_input_scale(input_scale), radar_filter=radar_filter,
+                   seed=seed, image_dtype="uint8")
+    dataset = Car1Dataset(path, **options)
     if limit is not None and limit < len(dataset):
-        dataset = Car1Dataset(path, augment=augment, image_aug=image_aug_for_input_scale(input_scale),
-                              radar_filter=radar_filter, seed=seed, sample_indices=range(limit))
+        dataset = Car1Dataset(path, sample_indices=range(limit), **options)
     return make_loader(dataset, batch_size, shuffle=shuffle, num_workers=workers, seed=seed, drop_last=drop_last,
                        num_replicas=world_size, rank=rank)
 

@@ -18,7 +18,8 @@ from car1_data.augment import (
     check_bev_transform,
     eval_image_augmentation,
     image_pixel_transform,
-    normalise_bgr_into,
+    normalise_rgb_into,
+    planes_into,
     denormalise_to_rgb,
     sample_bev_augmentation,
     sample_image_augmentation,
@@ -102,13 +103,29 @@ def test_training_draw_is_bottom_aligned_and_pads_narrow_images() -> None:
 
 
 def test_normalise_is_imagenet_rgb() -> None:
-    bgr = smooth_image(64, 32, seed=2)
+    rgb8 = smooth_image(64, 32, seed=2)
     out = np.empty((3, 32, 64), np.float32)
-    normalise_bgr_into(bgr, out)
-    rgb = bgr[:, :, ::-1].astype(np.float64) / 255
+    normalise_rgb_into(rgb8, out)
+    rgb = rgb8.astype(np.float64) / 255
     expected = ((rgb - [0.485, 0.456, 0.406]) / [0.229, 0.224, 0.225]).transpose(2, 0, 1)
     np.testing.assert_allclose(out, expected, atol=1e-5)
-    np.testing.assert_allclose(denormalise_to_rgb(out), bgr[:, :, ::-1], atol=1e-3)
+    np.testing.assert_allclose(denormalise_to_rgb(out), rgb8, atol=1e-3)
+
+
+def test_planes_into_is_chw() -> None:
+    rgb8 = smooth_image(64, 32, seed=3)
+    out = np.zeros((3, 32, 64), np.uint8)
+    planes_into(rgb8, out)
+    np.testing.assert_array_equal(out, rgb8.transpose(2, 0, 1))
+
+
+def test_warp_into_buffer_writes_in_place() -> None:
+    image = smooth_image(100, 60, seed=4)
+    A = image_pixel_transform(ImageAugParams(resize=0.05, crop=(0, 0, 64, 32), flip=True, rotation=0.05), (100, 60))
+    out = np.empty((32, 64, 3), np.uint8)
+    result = warp_image(image, A, (64, 32), out=out)
+    assert np.shares_memory(result, out)
+    np.testing.assert_array_equal(out, warp_image(image, A, (64, 32)))
 
 
 # --------------------------------------------------------------------------- BEV transform

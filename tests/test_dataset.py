@@ -178,6 +178,36 @@ def test_eval_image_is_the_fixed_resize_and_crop(store, group) -> None:
     assert sample["images"].shape == (6, 3, 320, 800)
 
 
+def test_uint8_images_normalised_by_the_model_equal_the_float_images(store) -> None:
+    from car1_model.image_backbone import normalise_images
+
+    as_float = Car1Dataset(store, augment=True, seed=2)
+    as_uint8 = Car1Dataset(store, augment=True, seed=2, image_dtype="uint8")
+    for index in (0, 3):
+        a, b = as_float[(1, index)], as_uint8[(1, index)]
+        assert b["images"].dtype == np.uint8 and b["images"].shape == a["images"].shape
+        np.testing.assert_allclose(normalise_images(torch.from_numpy(b["images"])).numpy(), a["images"], atol=2e-6)
+        for key in ("image_transform", "cam_to_ego", "target_200", "valid_256", "radar_points"):
+            np.testing.assert_array_equal(a[key], b[key])
+    with pytest.raises(Car1InputError, match="image_dtype"):
+        Car1Dataset(store, image_dtype="float16")
+
+
+def test_decoder_gives_the_pixels_of_cv2_imdecode(store, group) -> None:
+    """simplejpeg into a reused buffer vs OpenCV's decoder (both libjpeg-turbo, exact)."""
+    dataset = Car1Dataset(store)
+    for row in (0, 5):
+        sizes = np.asarray(group["camera/jpeg_size"][row])
+        blobs = np.asarray(group["camera/jpeg"][row])
+        for cam in range(6):
+            ours = dataset.decode_image(blobs[cam, : sizes[cam]], row, cam)
+            reference = cv2.cvtColor(cv2.imdecode(blobs[cam, : sizes[cam]], cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            np.testing.assert_array_equal(ours, reference)
+    broken = blobs[0, : sizes[0] // 3].copy()
+    with pytest.raises(Car1InputError, match="cannot be decoded"):
+        dataset.decode_image(broken, 5, 0)
+
+
 # --------------------------------------------------------------------------- radar
 
 
