@@ -104,6 +104,10 @@ class UNetConfig:
 class HeadConfig:
     channels: int = 128
     aux_channels: int = 64
+    # Initial vehicle probability of every cell (the logit layers' bias, RetinaNet-style):
+    # about the share of vehicle cells in nuScenes BEV maps, so training does not spend its
+    # first hundreds of steps pulling a 0.5 prior down to it.
+    prior_probability: float = 0.02
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,8 @@ is the same double conv on the fused features, at the 256 grid (no resampling).
 """
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -19,8 +21,14 @@ from .layers import ConvBnAct
 
 
 class LogitHead(nn.Sequential):
-    def __init__(self, in_channels: int, channels: int) -> None:
-        super().__init__(ConvBnAct(in_channels, channels, 3), nn.Conv2d(channels, 1, 1))
+    """3x3 conv-BN-ReLU, 1x1 conv to one logit; the logit's bias starts at the prior's logit."""
+
+    def __init__(self, in_channels: int, channels: int, prior_probability: float = 0.5) -> None:
+        if not 0.0 < prior_probability < 1.0:
+            raise ValueError(f"prior_probability {prior_probability} must be in (0, 1)")
+        logit = nn.Conv2d(channels, 1, 1)
+        nn.init.constant_(logit.bias, math.log(prior_probability / (1.0 - prior_probability)))
+        super().__init__(ConvBnAct(in_channels, channels, 3), logit)
 
 
 class GridResample(nn.Module):
@@ -38,10 +46,10 @@ class GridResample(nn.Module):
 class SegmentationHead(nn.Module):
     """(B, C, 256, 256) -> (B, 1, 200, 200) logits."""
 
-    def __init__(self, in_channels: int, channels: int) -> None:
+    def __init__(self, in_channels: int, channels: int, prior_probability: float = 0.5) -> None:
         super().__init__()
         self.resample = GridResample(GRID_256, GRID_200)
-        self.logits = LogitHead(in_channels, channels)
+        self.logits = LogitHead(in_channels, channels, prior_probability)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.logits(self.resample(x))

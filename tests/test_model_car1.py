@@ -74,7 +74,11 @@ def test_fusion_model_runs_on_one_sensor_and_with_no_radar_at_all(batch):
         no_points = model(empty)
     assert "modality_weights" not in camera_only and "modality_weights" not in radar_only
     assert camera_only["logits_200"].shape == radar_only["logits_200"].shape == no_points["logits_200"].shape
-    assert not torch.allclose(camera_only["logits_200"], radar_only["logits_200"])
+    # untrained and in eval mode the logits sit at the prior within ~1e-5; batch statistics show the difference
+    model.train()
+    with torch.no_grad():
+        difference = (model(batch, modality="camera")["logits_200"] - model(batch, modality="radar")["logits_200"]).abs()
+    assert float(difference.mean()) > 0.01
     with pytest.raises(ValueError):
         tiny("camera")(batch, modality="radar")
 
@@ -186,3 +190,25 @@ def test_backbone_weight_errors_are_clear(tmp_path, monkeypatch):
     monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(tmp_path / "empty-cache"))
     with pytest.raises(Car1InputError, match="offline"):
         create_backbone(ImageBackboneConfig(name="efficientvit_b0", weights="timm"))
+
+
+def test_untrained_model_predicts_the_prior_and_reads_uint8_images(small_batch):
+    """The heads start at the configured prior (RetinaNet-style bias), and uint8 RGB images give
+    the outputs of their ImageNet-normalised float version."""
+    from car1_model.image_backbone import normalise_images
+
+    model = tiny("camera").eval()
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).view(3, 1, 1)
+    as_uint8 = (small_batch["images"] * std + mean).mul(255).round().clamp(0, 255).to(torch.uint8)
+    reference = ((as_uint8.double() / 255 - mean.double()) / std.double()).float()  # independent formula
+    torch.testing.assert_close(normalise_images(as_uint8), reference, atol=1e-5, rtol=0)
+    with torch.no_grad():
+        from_uint8 = model(dict(small_batch, images=as_uint8))
+        from_float = model(dict(small_batch, images=reference))
+    torch.testing.assert_close(from_uint8["logits_200"], from_float["logits_200"], atol=1e-4, rtol=0)
+    prior = model.cfg.head.prior_probability
+    for key in ("logits_200", "aux_logits"):
+        assert abs(float(torch.sigmoid(from_uint8[key]).median()) - prior) < 0.5 * prior, key
+    with pytest.raises(TypeError, match="uint8"):
+        normalise_images(reference)
