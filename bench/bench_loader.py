@@ -1,14 +1,15 @@
 """The training loader (car1_data.loader) against a devkit on-the-fly loader and the JPEG bound.
 
-    .venv/bin/python -m bench.bench_loader [--dataroot ../shared/nuscenes-real] [--store DIR/val.zarr]
-                                           [--samples 24] [--batch-size 2] [--rss-epochs 6]
+    .venv/bin/python -m bench.bench_loader [--samples 24] [--batch-size 2] [--rss-epochs 6]
 
-Side by side in one run, on the same samples (the first ``--samples`` of the v1.0-mini val
-store, prepared with --radar-sweeps 1 when --store is not given) and the same augmentation
-draws (each sample's generator from car1's dataset):
+Side by side in one run, on the same samples and the same augmentation draws (each sample's
+generator from car1's dataset), on two stores: the first ``--samples`` of nuscenes-real's
+v1.0-mini val (1 radar sweep: the slice has no sweep files) and of a synthetic world with 7
+sweeps per radar (as CaR1 trains), both prepared under the temp dir:
 
-1. car1's loader, train augmentations, uint8 images (what car1 train loads) with 0 / 1 / 2
-   workers and float32 normalised images with 0 / 2 workers (best of 2 epochs after a warm-up);
+1. car1's loader, train augmentations: decoded stored images with the warp left to the GPU
+   (what car1 train does on CUDA), warped uint8 images (what it does on a CPU), warped float32
+   normalised images; 0 / 1 / 2 workers (best of 2 epochs after a warm-up);
 2. a devkit on-the-fly loader making the same sample from the raw dataroot the way
    SimpleBEV- / bevradar-style projects do: PIL decode of the 1600x900 JPEG, resize, crop,
    flip, rotate; ``RadarPointCloud.from_file_multisweep`` per radar; ``get_boxes`` moved to
@@ -67,10 +68,11 @@ REPO = Path(__file__).resolve().parents[1]
 class DevkitOnTheFlyDataset(torch.utils.data.Dataset):
     """The same sample as car1's (same augmentation draws) from the raw dataroot via the devkit."""
 
-    def __init__(self, nusc, reference: Car1Dataset, epoch: int):
+    def __init__(self, nusc, reference: Car1Dataset, epoch: int, sweeps: int = 1):
         self.nusc = nusc
         self.reference = reference
         self.epoch = epoch
+        self.sweeps = sweeps
 
     def __len__(self) -> int:
         return len(self.reference)
@@ -105,7 +107,7 @@ class DevkitOnTheFlyDataset(torch.utils.data.Dataset):
             transforms[k] = image_pixel_transform(p, (1600, 900))
         points = []
         for channel in RADAR_ORDER:
-            cloud, _times = RadarPointCloud.from_file_multisweep(nusc, sample, channel, REF_CHANNEL, nsweeps=1)
+            cloud, _times = RadarPointCloud.from_file_multisweep(nusc, sample, channel, REF_CHANNEL, nsweeps=self.sweeps)
             xyz = (lidar_to_ego[:3, :3] @ cloud.points[:3] + lidar_to_ego[:3, 3:]).T
             points.append(np.column_stack([xyz, cloud.points[3:].T]))
         radar = np.concatenate(points).astype(np.float32)
@@ -178,107 +180,157 @@ def jpeg_bound_seconds(dataset: Car1Dataset, decoder: str, repeats: int = 2) -> 
     return best
 
 
-def ensure_store(dataroot: str, store: str | None) -> Path:
-    if store:
-        return Path(store)
+def real_store() -> tuple[Path, str, str]:
+    """(store, dataroot, version): the v1.0-mini val split of nuscenes-real, 1 radar sweep
+    (the slice has no sweep files), prepared once under the temp dir."""
     from car1_data.prepare import PrepareOptions, prepare
 
+    dataroot = str((REPO / ".." / "shared" / "nuscenes-real").resolve())
     out = Path(tempfile.gettempdir()) / "car1_bench_loader"
     prepare(PrepareOptions(dataroot=dataroot, version="v1.0-mini", split="val", out=str(out), radar_sweeps=1,
                            progress=False))
-    return out / "val.zarr"
+    return out / "val.zarr", dataroot, "v1.0-mini"
+
+
+def synthetic_store() -> tuple[Path, str, str]:
+    """(store, dataroot, version): a car1 synth world (1600x900 camera JPEGs, 7 radar sweeps)
+    prepared with CaR1's 7 sweeps, under the temp dir."""
+    from car1_data.prepare import PrepareOptions, prepare
+    from car1_data.synth import SynthConfig, generate_world
+
+    root = Path(tempfile.gettempdir()) / "car1_bench_loader_synth"
+    world = root / "world"
+    if not (world / "car1_synth_complete.json").exists():
+        generate_world(world, SynthConfig(scenes=2, samples_per_scene=12), overwrite=True)
+    prepare(PrepareOptions(dataroot=str(world), version="v1.0-trainval", split="all", out=str(root / "cache"),
+                           radar_sweeps=7, progress=False))
+    return root / "cache" / "all.zarr", str(world), "v1.0-trainval"
+
+
+def measure(store: Path, dataroot: str, version: str, sweeps: int, samples: int, batch_size: int,
+            rss_epochs: int) -> dict:
+    """Every contender on the first ``samples`` samples of ``store``: samples/s by row name."""
+    configs = {"uint8": dict(image_dtype="uint8"), "float32": dict(image_dtype="float32"),
+               "stored": dict(warp_images=False)}
+    datasets = {name: Car1Dataset(store, augment=True, seed=0, sample_indices=range(samples), **options)
+                for name, options in configs.items()}
+    dataset = datasets["uint8"]
+    n = len(dataset)
+    rates: dict[tuple[str, int], float] = {}
+    for name, workers in (("stored", 0), ("stored", 1), ("stored", 2), ("uint8", 0), ("uint8", 1), ("uint8", 2),
+                          ("float32", 0), ("float32", 2)):
+        loader = make_loader(datasets[name], batch_size, shuffle=False, num_workers=workers, pin_memory=False)
+        epoch_seconds(loader, 0)  # warm-up: worker start, page cache
+        rates[name, workers] = n / min(epoch_seconds(loader, 1), epoch_seconds(loader, 2))
+        del loader
+
+    # before the devkit is loaded: workers forked from a process holding its tables would
+    # show copy-on-write growth that is the devkit's, not the loader's
+    rss = []
+    if rss_epochs:
+        loader = make_loader(dataset, batch_size, num_workers=2, pin_memory=False)
+        for epoch in range(rss_epochs):
+            epoch_seconds(loader, epoch)
+            rss.append(children_rss_mb())
+        del loader
+
+    from nuscenes.nuscenes import NuScenes
+
+    nusc = NuScenes(version=version, dataroot=dataroot, verbose=False)
+    for workers in (0, 2):
+        devkit_set = DevkitOnTheFlyDataset(nusc, dataset, epoch=1, sweeps=sweeps)
+        extra = dict(persistent_workers=True, worker_init_fn=worker_init) if workers else {}
+        loader = DataLoader(devkit_set, batch_size=batch_size, num_workers=workers, collate_fn=collate, **extra)
+        epoch_seconds(loader, 0)  # warm-up as for car1: worker start, the raw files in the page cache
+        rates["devkit", workers] = n / epoch_seconds(loader, 1)
+        del loader
+    rates["bound", 0] = n / jpeg_bound_seconds(dataset, "car1")
+    rates["bound cv2", 0] = n / jpeg_bound_seconds(dataset, "cv2")
+    # the two loaders make the same images: mean |difference| (0..255) on the first sample
+    ours_images = datasets["float32"][(1, 0)]["images"]
+    devkit_images = DevkitOnTheFlyDataset(nusc, dataset, epoch=1, sweeps=sweeps)[0]["images"]
+    difference = float(np.mean(np.abs(ours_images - devkit_images) * np.asarray(IMAGENET_STD)[:, None, None])) * 255
+    points = np.mean([len(dataset[(1, i)]["radar_points"]) for i in range(min(n, 4))])
+    size = tuple(int(v) for v in dataset.tables.image_size[dataset.rows[0], 0])
+    return {"rates": rates, "rss": rss, "difference": difference, "n": n, "points": points, "stored_size": size}
+
+
+ROWS = (
+    (("stored", 0), "car1, image warp on the GPU (`car1 train` on CUDA), 0 workers"),
+    (("stored", 1), "car1, image warp on the GPU, 1 worker"),
+    (("stored", 2), "car1, image warp on the GPU, 2 workers"),
+    (("uint8", 0), "car1, warped uint8 images (`car1 train` on CPU), 0 workers"),
+    (("uint8", 1), "car1, warped uint8 images, 1 worker"),
+    (("uint8", 2), "car1, warped uint8 images, 2 workers"),
+    (("float32", 0), "car1, warped float32 normalised images, 0 workers"),
+    (("float32", 2), "car1, warped float32 normalised images, 2 workers"),
+    (("devkit", 0), "devkit on-the-fly (float32 normalised), 0 workers"),
+    (("devkit", 2), "devkit on-the-fly (float32 normalised), 2 workers"),
+    (("bound", 0), "bound: decode the 6 stored JPEGs only, car1's decoder (1 core)"),
+    (("bound cv2", 0), "bound: the same with cv2.imdecode (1 core)"),
+)
+
+
+def report(title: str, m: dict) -> str:
+    r = m["rates"]
+    table = "\n".join(f"| {name} | {r[key]:.2f} | {1e3 / r[key]:.1f} | {r[key] / r['devkit', 0]:.1f}x |" for key, name in ROWS)
+    lines = [
+        f"### {title}",
+        "",
+        "| loader | samples/s | ms/sample | vs devkit, 0 workers |",
+        "| --- | --- | --- | --- |",
+        table,
+        "",
+        f"- vs the devkit loader at the same worker count (0 / 2 workers): GPU warp {r['stored', 0] / r['devkit', 0]:.1f}x / "
+        f"{r['stored', 2] / r['devkit', 2]:.1f}x; warped uint8 {r['uint8', 0] / r['devkit', 0]:.1f}x / "
+        f"{r['uint8', 2] / r['devkit', 2]:.1f}x; warped float32 {r['float32', 0] / r['devkit', 0]:.1f}x / "
+        f"{r['float32', 2] / r['devkit', 2]:.1f}x (goal: at least 10x).",
+        f"- time per sample in one process vs the JPEG bound on one core: GPU warp {r['bound', 0] / r['stored', 0]:.2f}x, "
+        f"warped uint8 {r['bound', 0] / r['uint8', 0]:.2f}x, warped float32 {r['bound', 0] / r['float32', 0]:.2f}x "
+        "(goal: within 2x).",
+        f"- {m['points']:.0f} radar points per sample (after the devkit filter); stored images {m['stored_size'][0]}x"
+        f"{m['stored_size'][1]}; the first sample's network images of car1 and the devkit loader differ by "
+        f"{m['difference']:.1f} grey levels on average (PIL bicubic resize + separate rotate vs one bilinear warp).",
+    ]
+    if m["rss"]:
+        lines.append(f"- Worker RSS (2 persistent workers, summed, MB) after each of {len(m['rss'])} epochs: "
+                     f"{', '.join(f'{v:.0f}' for v in m['rss'])}.")
+    return "\n".join(lines)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--dataroot", default=str((REPO / ".." / "shared" / "nuscenes-real").resolve()))
-    parser.add_argument("--store", default=None, help="a prepared val.zarr (default: prepare one under the temp dir)")
     parser.add_argument("--samples", type=int, default=24)
     parser.add_argument("--batch-size", type=int, default=2)
     parser.add_argument("--rss-epochs", type=int, default=6)
     args = parser.parse_args()
     cv2.setNumThreads(1)  # in-process runs use one core, as each worker does
     torch.set_num_threads(1)
-    store = ensure_store(args.dataroot, args.store)
-    datasets = {dtype: Car1Dataset(store, augment=True, seed=0, sample_indices=range(args.samples), image_dtype=dtype)
-                for dtype in IMAGE_DTYPES}
-    dataset = datasets["uint8"]  # the trainer's format
-    n = len(dataset)
-
-    ours: dict[tuple[str, int], float] = {}
-    for dtype, workers in (("uint8", 0), ("uint8", 1), ("uint8", 2), ("float32", 0), ("float32", 2)):
-        loader = make_loader(datasets[dtype], args.batch_size, shuffle=False, num_workers=workers, pin_memory=False)
-        epoch_seconds(loader, 0)  # warm-up: worker start, page cache
-        ours[dtype, workers] = n / min(epoch_seconds(loader, 1), epoch_seconds(loader, 2))
-        del loader
-
-    # before the devkit is loaded: workers forked from a process holding its tables would
-    # show copy-on-write growth that is the devkit's, not the loader's
-    rss = []
-    loader = make_loader(dataset, args.batch_size, num_workers=2, pin_memory=False)
-    for epoch in range(args.rss_epochs):
-        epoch_seconds(loader, epoch)
-        rss.append(children_rss_mb())
-    del loader
-
-    from nuscenes.nuscenes import NuScenes
-
-    nusc = NuScenes(version="v1.0-mini", dataroot=args.dataroot, verbose=False)
-    devkit = {}
-    for workers in (0, 2):
-        devkit_set = DevkitOnTheFlyDataset(nusc, dataset, epoch=1)
-        extra = dict(persistent_workers=True, worker_init_fn=worker_init) if workers else {}
-        loader = DataLoader(devkit_set, batch_size=args.batch_size, num_workers=workers, collate_fn=collate, **extra)
-        epoch_seconds(loader, 0)  # warm-up as for car1: worker start, the raw files in the page cache
-        devkit[workers] = n / epoch_seconds(loader, 1)
-        del loader
-
-    bound = n / jpeg_bound_seconds(dataset, "car1")
-    bound_cv2 = n / jpeg_bound_seconds(dataset, "cv2")
-    # the two loaders make the same images: mean |difference| (0..255) on the first sample
-    ours_images = datasets["float32"][(1, 0)]["images"]
-    devkit_images = DevkitOnTheFlyDataset(nusc, dataset, epoch=1)[0]["images"]
-    image_difference = float(np.mean(np.abs(ours_images - devkit_images) * np.asarray(IMAGENET_STD)[:, None, None])) * 255
-
+    real = measure(*real_store(), sweeps=1, samples=args.samples, batch_size=args.batch_size, rss_epochs=args.rss_epochs)
+    synthetic = measure(*synthetic_store(), sweeps=7, samples=args.samples, batch_size=args.batch_size, rss_epochs=0)
     load = os.getloadavg()[0]
-    rows = [
-        ("car1 loader, uint8 images, 0 workers (in process)", ours["uint8", 0]),
-        ("car1 loader, uint8 images, 1 worker", ours["uint8", 1]),
-        ("car1 loader, uint8 images, 2 workers", ours["uint8", 2]),
-        ("car1 loader, float32 normalised images, 0 workers", ours["float32", 0]),
-        ("car1 loader, float32 normalised images, 2 workers", ours["float32", 2]),
-        ("devkit on-the-fly (float32 normalised), 0 workers", devkit[0]),
-        ("devkit on-the-fly (float32 normalised), 2 workers", devkit[2]),
-        ("bound: decode the 6 stored JPEGs only, car1's decoder (1 core)", bound),
-        ("bound: the same with cv2.imdecode (1 core)", bound_cv2),
-    ]
-    table = "\n".join(f"| {name} | {rate:.2f} | {1e3 / rate:.0f} | {rate / devkit[0]:.1f}x |" for name, rate in rows)
     markdown = (
         "## Training loader vs a devkit on-the-fly loader\n\n"
-        f"`bench/bench_loader.py`: the first {n} samples of the v1.0-mini val store (--radar-sweeps 1, images stored "
-        f"at 0.625, 1000x562), train augmentations (CaR1's: resize 0.47-0.625, crop 320x800, flip, ±5.4°; BEV ±45°, "
-        f"0.9-1.1, flips, N(0, 0.5 m)), batch {args.batch_size}; both loaders make the same samples with the same "
-        f"augmentation draws; after a warm-up epoch, car1 best of 2 epochs, devkit 1 epoch, bound best of 2 passes. "
-        f"{machine_line()}; load average {load:.1f} at the end (figures are from one run, read the ratios).\n\n"
-        "| loader | samples/s | ms/sample | vs devkit, 0 workers |\n| --- | --- | --- | --- |\n"
-        f"{table}\n\n"
-        f"- car1 (uint8, as `car1 train` loads) vs devkit at the same worker count: {ours['uint8', 0] / devkit[0]:.1f}x "
-        f"(0 workers), {ours['uint8', 2] / devkit[2]:.1f}x (2 workers) (goal: at least 10x). With float32 normalised "
-        f"images made on the CPU: {ours['float32', 0] / devkit[0]:.1f}x and {ours['float32', 2] / devkit[2]:.1f}x.\n"
-        f"- car1 in one process vs the JPEG bound on one core: {bound / ours['uint8', 0]:.2f}x the bound's time per "
-        f"sample with uint8 images, {bound / ours['float32', 0]:.2f}x with float32 (goal: within 2x). The bound "
-        "decodes with car1's own decoder (libjpeg-turbo via simplejpeg, into a reused buffer), the tightest one here; "
-        f"against cv2.imdecode the ratios are {bound_cv2 / ours['uint8', 0]:.2f}x and {bound_cv2 / ours['float32', 0]:.2f}x.\n"
-        "- uint8 images are what `car1 train` and `car1 eval` load: the model normalises them on its device "
-        "(`normalise_images`, equal to the CPU normalisation within 2e-6, tested), and a batch is 4x smaller to "
-        "collate, pass between processes, pin and copy.\n"
-        f"- Worker RSS (2 persistent workers, summed, MB) after each of {args.rss_epochs} epochs: "
-        f"{', '.join(f'{v:.0f}' for v in rss)}.\n"
-        f"- Same samples: the first sample's network images from the two loaders differ by {image_difference:.1f} "
-        "grey levels on average (PIL bicubic resize + separate rotate vs one bilinear warp from the stored image).\n"
-        "- Per sample car1 makes 2 reads straight from the shard files (the 6 JPEGs in one chunk, the radar points; "
-        "features are encoded from them), decodes and warps each image into reused per-process buffers; labels are "
-        "re-rasterised from the footprints held in memory."
+        f"`bench/bench_loader.py`, one run: {args.samples} samples of each store, train augmentations (CaR1's: resize "
+        "0.47-0.625, crop 320x800, flip, ±5.4°; BEV ±45°, 0.9-1.1, flips, N(0, 0.5 m)), batch "
+        f"{args.batch_size}; both loaders make the same samples with the same augmentation draws; after a warm-up "
+        f"epoch, car1 best of 2 epochs, devkit 1 epoch, bound best of 2 passes. {machine_line()}; load average "
+        f"{load:.1f} at the end (read the ratios).\n\n"
+        "The devkit loader makes each sample from the raw dataroot as SimpleBEV- / bevradar-style projects do: PIL "
+        "decode of the 1600x900 JPEG, resize, crop, flip, rotate, normalise; `RadarPointCloud.from_file_multisweep` "
+        "per radar; `get_boxes` moved to the ego frame; labels rasterised. car1 reads the prepared store. "
+        "Three car1 image paths: the decoded stored images with the warp (one `grid_sample` per batch) and the "
+        "normalisation left to the GPU, which is what `car1 train` and `car1 eval` do on CUDA (`--image-warp auto`); "
+        "warped uint8 images, normalised by the model (what they do on a CPU); warped float32 normalised images "
+        "(`Car1Dataset`'s default, for other consumers). The GPU's share of the first (a bilinear resampling of "
+        "6 x 320 x 800 pixels per sample) is not in these CPU figures.\n\n"
+        + report("nuScenes-real, v1.0-mini val (1 radar sweep: the slice has no sweep files)", real)
+        + "\n\n"
+        + report("Synthetic world (`car1 synth`, 1600x900 JPEGs), 7 radar sweeps per radar as CaR1 trains", synthetic)
+        + "\n\nPer sample car1 makes 2 reads straight from the shard files (the 6 JPEGs in one chunk, the radar "
+        "points; features are encoded from them), decodes (libjpeg-turbo via simplejpeg, the same pixels as "
+        "cv2.imdecode) into reused per-process buffers or straight into the batch; labels are re-rasterised from the "
+        "footprints held in memory."
     )
     print(markdown)
     write_section("loader", markdown)

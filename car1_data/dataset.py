@@ -245,6 +245,13 @@ class Car1Dataset(Dataset):
     per sample (a random subset, drawn from the sample's generator). ``sample_indices``
     restricts the dataset to these positions among the store's valid samples.
 
+    ``image_dtype`` is ``"float32"`` (ImageNet-normalised, the network's input) or ``"uint8"``
+    (RGB 0..255; the network normalises it on its device: what the trainer uses on the CPU).
+    ``warp_images=False`` leaves the image warp to the training device: samples carry
+    ``stored_images`` (6, h, w, 3) uint8 RGB, the decoded stored JPEGs, instead of ``images``,
+    and ``car1_data.device_images.finish_images`` warps them with ``image_transform`` there
+    (what the trainer does on a GPU: the decode is then the loader's only image work).
+
     An index is a position (int) or an ``(epoch, position)`` pair; the loader's sampler sends
     pairs so persistent workers see the current epoch without being told.
     """
@@ -252,8 +259,9 @@ class Car1Dataset(Dataset):
     def __init__(self, store_path: str | Path, augment: bool = False, *, image_aug: ImageAugConfig = ImageAugConfig(),
                  bev_aug: BevAugConfig = BevAugConfig(), radar_filter: str | RadarFilter = "devkit",
                  max_radar_points: int | None = None, seed: int = 0, sample_indices: Sequence[int] | None = None,
-                 image_dtype: str = "float32"):
+                 image_dtype: str = "float32", warp_images: bool = True):
         self.store_path = str(store_path)
+        self.warp_images = bool(warp_images)
         if image_dtype not in IMAGE_DTYPES:
             raise Car1InputError(f"image_dtype {image_dtype!r}: choose one of {', '.join(IMAGE_DTYPES)}")
         self.image_dtype = image_dtype
@@ -328,13 +336,16 @@ class Car1Dataset(Dataset):
             buffer = self._scratch[name] = np.empty(shape, dtype=np.uint8)
         return buffer
 
-    def decode_image(self, blob: np.ndarray, row: int, cam: int) -> np.ndarray:
-        """A stored JPEG -> (h, w, 3) RGB uint8, decoded into this process's scratch buffer
-        (valid until the next call). libjpeg-turbo via simplejpeg: the same pixels as
-        cv2.imdecode, straight into a reused buffer and in RGB."""
+    def decode_image(self, blob: np.ndarray, row: int, cam: int, out: np.ndarray | None = None) -> np.ndarray:
+        """A stored JPEG -> (h, w, 3) RGB uint8, decoded into ``out`` or else this process's
+        scratch buffer (valid until the next call). libjpeg-turbo via simplejpeg: the same
+        pixels as cv2.imdecode, straight into a given buffer and in RGB."""
         w, h = (int(v) for v in self.tables.image_size[row, cam])
         try:
-            return simplejpeg.decode_jpeg(blob, "RGB", buffer=self._buffer("decoded", (h, w, 3)))
+            image = simplejpeg.decode_jpeg(blob, "RGB", buffer=self._buffer("decoded", (h, w, 3)) if out is None else out)
+            if image.shape != (h, w, 3):
+                raise ValueError(f"decoded size {image.shape[1]}x{image.shape[0]}, camera/image_size says {w}x{h}")
+            return image
         except ValueError as err:
             raise Car1InputError(f"{self.store_path}: camera/jpeg row {row} camera {CAMERA_ORDER[cam]} "
                                  f"cannot be decoded ({err}); run car1 inspect --verify on the store") from None
@@ -373,22 +384,32 @@ class Car1Dataset(Dataset):
         # images: one read for all six, sliced to the longest JPEG of this sample
         sizes = tables.jpeg_size[row]
         blobs = self._row("camera/jpeg", row)
-        images = np.empty((len(CAMERA_ORDER), 3, fh, fw), dtype=self.image_dtype)
         transforms = np.empty((len(CAMERA_ORDER), 3, 3), dtype=np.float64)
-        warped = self._buffer("warped", (fh, fw, 3))
-        for cam, params in enumerate(image_params):
-            stored = self.decode_image(blobs[cam, : sizes[cam]], row, cam)
-            transforms[cam] = image_pixel_transform(params, (stored.shape[1], stored.shape[0]))
-            warp_image(stored, transforms[cam], (fw, fh), out=warped)
-            if self.image_dtype == "uint8":
-                planes_into(warped, images[cam])
-            else:
-                normalise_rgb_into(warped, images[cam])
+        if not self.warp_images:  # decoded straight into the sample; the device warps
+            stored_size = tuple(int(v) for v in tables.image_size[row, 0])
+            if (tables.image_size[row] != stored_size).any():
+                raise Car1InputError(f"{self.store_path}: row {row} has cameras of different stored sizes; "
+                                     "use warp_images=True")
+            images = np.empty((len(CAMERA_ORDER), stored_size[1], stored_size[0], 3), dtype=np.uint8)
+            for cam, params in enumerate(image_params):
+                self.decode_image(blobs[cam, : sizes[cam]], row, cam, out=images[cam])
+                transforms[cam] = image_pixel_transform(params, stored_size)
+        else:
+            images = np.empty((len(CAMERA_ORDER), 3, fh, fw), dtype=self.image_dtype)
+            warped = self._buffer("warped", (fh, fw, 3))
+            for cam, params in enumerate(image_params):
+                stored = self.decode_image(blobs[cam, : sizes[cam]], row, cam)
+                transforms[cam] = image_pixel_transform(params, (stored.shape[1], stored.shape[0]))
+                warp_image(stored, transforms[cam], (fw, fh), out=warped)
+                if self.image_dtype == "uint8":
+                    planes_into(warped, images[cam])
+                else:
+                    normalise_rgb_into(warped, images[cam])
 
         points, features = self.radar(row, rng)
         points, features = transform_radar(points, features, M)
         sample: dict[str, Any] = {
-            "images": images,
+            "images" if self.warp_images else "stored_images": images,
             "intrinsics": tables.intrinsics[row].astype(np.float32),
             "image_transform": transforms.astype(np.float32),
             "cam_to_ego": transform_cameras(tables.cam_to_ego[row], M).astype(np.float32),

@@ -18,15 +18,17 @@ from torch.utils.data import DataLoader, DistributedSampler, Sampler
 from car1_data.dataset import LABEL_GRIDS, Car1Dataset
 from car1_data.errors import Car1InputError
 
-BATCH_KEYS_STACKED = ("images", "intrinsics", "image_transform", "cam_to_ego", "bev_transform") + tuple(
+BATCH_KEYS_STACKED = ("intrinsics", "image_transform", "cam_to_ego", "bev_transform") + tuple(
     f"{kind}_{grid.name}" for grid in LABEL_GRIDS for kind in ("target", "valid")
 )
+IMAGE_KEYS = ("images", "stored_images")  # network inputs, or decoded stored images for the device warp
 
 
 def collate(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """The batch contract: stacked tensors, radar concatenated with per-sample end offsets
     (Pointcept's ``offset``: sample b owns rows offsets[b-1]:offsets[b]), tokens as a list."""
-    batch: dict[str, Any] = {key: torch.from_numpy(np.stack([s[key] for s in samples])) for key in BATCH_KEYS_STACKED}
+    keys = BATCH_KEYS_STACKED + tuple(k for k in IMAGE_KEYS if k in samples[0])
+    batch: dict[str, Any] = {key: torch.from_numpy(np.stack([s[key] for s in samples])) for key in keys}
     batch["radar_points"] = torch.from_numpy(np.concatenate([s["radar_points"] for s in samples]))
     batch["radar_features"] = torch.from_numpy(np.concatenate([s["radar_features"] for s in samples]))
     batch["radar_offsets"] = torch.from_numpy(np.cumsum([len(s["radar_points"]) for s in samples]).astype(np.int64))

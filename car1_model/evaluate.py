@@ -77,7 +77,9 @@ def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = 
     filter_name = radar_filter or data.get("train_config", {}).get("radar_filter", "devkit")
     input_scale = data.get("train_config", {}).get("input_scale", 1.0)
     loader = build_loader(store_path, augment=False, batch_size=1, shuffle=False, drop_last=False, workers=workers,
-                          seed=0, radar_filter=filter_name, input_scale=input_scale, limit=limit)
+                          seed=0, radar_filter=filter_name, input_scale=input_scale, limit=limit,
+                          warp_on_device=dev.type == "cuda")
+    final_size = loader.dataset.image_aug.final_size
     conditions = sample_conditions(store_path)
     metric = VehicleIoU()
     shown: list[dict[str, np.ndarray]] = []
@@ -86,7 +88,7 @@ def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = 
     amp = torch.bfloat16 if dev.type == "cuda" else None
     with torch.no_grad():
         for k, batch in enumerate(tqdm(loader, desc="eval", unit="sample", disable=not progress, dynamic_ncols=True)):
-            batch = to_device(batch, dev)
+            batch = to_device(batch, dev, final_size)
             with torch.autocast(dev.type, dtype=amp, enabled=amp is not None):
                 out = model(batch, modality=modality)
             metric.update(out["logits_200"], batch["target_200"], batch["valid_200"],

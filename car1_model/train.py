@@ -29,6 +29,7 @@ from car1_data.conventions import GRID_200, GRID_256
 from car1_data.errors import Car1InputError
 from car1_data.augment import ImageAugConfig
 from car1_data.dataset import Car1Dataset
+from car1_data.device_images import finish_images
 from car1_data.loader import make_loader
 from car1_data.store import open_store
 
@@ -62,6 +63,7 @@ class TrainConfig:
     limit_train: int | None = None  # use only the first N training samples
     limit_val: int | None = None
     input_scale: float = 1.0  # network input size relative to CaR1's 320x800 crops (CPU demo: 0.4)
+    image_warp: str = "auto"  # where images are warped: auto (device on CUDA, else cpu) | cpu | device
     amp: str = "auto"  # auto (bf16 on CUDA) | bf16 | off
     device: str = "auto"
     progress: bool = True
@@ -97,11 +99,12 @@ def image_aug_for_input_scale(scale: float) -> ImageAugConfig:
 
 def build_loader(path: Path, *, augment: bool, batch_size: int, shuffle: bool, drop_last: bool, workers: int,
                  seed: int, radar_filter: str, input_scale: float, limit: int | None = None, rank: int = 0,
-                 world_size: int = 1):
+                 world_size: int = 1, warp_on_device: bool = False):
     """Dataset and loader over a store; ``limit`` keeps the first N valid samples. Images
-    come as uint8 (the model normalises them on its device)."""
+    come as uint8 network inputs (the model normalises them on its device), or with
+    ``warp_on_device`` as the decoded stored images (``finish_images`` warps them there)."""
     options = dict(augment=augment, image_aug=image_aug_for_input_scale(input_scale), radar_filter=radar_filter,
-                   seed=seed, image_dtype="uint8")
+                   seed=seed, image_dtype="uint8", warp_images=not warp_on_device)
     dataset = Car1Dataset(path, **options)
     if limit is not None and limit < len(dataset):
         dataset = Car1Dataset(path, sample_indices=range(limit), **options)
@@ -137,8 +140,22 @@ def set_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
-    return {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+def resolve_image_warp(image_warp: str, device_type: str) -> bool:
+    """True when the images are to be warped on the training device (``auto``: on CUDA)."""
+    if image_warp not in ("auto", "cpu", "device"):
+        raise Car1InputError(f"--image-warp {image_warp}: choose one of auto, cpu, device")
+    return image_warp == "device" or (image_warp == "auto" and device_type == "cuda")
+
+
+def to_device(batch: dict[str, Any], device: torch.device, final_size: tuple[int, int] | None = None) -> dict[str, Any]:
+    """The batch on ``device``; decoded stored images (a loader with warp_on_device) are
+    warped there to ``final_size`` network inputs."""
+    moved = {k: v.to(device, non_blocking=True) if torch.is_tensor(v) else v for k, v in batch.items()}
+    if "stored_images" in moved:
+        if final_size is None:
+            raise ValueError("a batch of stored images needs the network input size (final_size)")
+        moved = finish_images(moved, final_size)
+    return moved
 
 
 def plot_curves(metrics_path: Path, png_path: Path) -> None:
@@ -172,11 +189,12 @@ def plot_curves(metrics_path: Path, png_path: Path) -> None:
 @torch.no_grad()
 def validate(model: torch.nn.Module, loader, device: torch.device, amp_dtype, distributed: bool,
              modality: str | None = None, progress: bool = False) -> dict[str, float]:
+    final_size = loader.dataset.image_aug.final_size
     """IoU summed over the loader's samples (all ranks' sums added before dividing)."""
     model.eval()
     metric = VehicleIoU()
     for batch in tqdm(loader, desc="val", unit="batch", disable=not progress, leave=False, dynamic_ncols=True):
-        batch = to_device(batch, device)
+        batch = to_device(batch, device, final_size)
         with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
             out = model(batch, modality=modality) if modality else model(batch)
         metric.update(out["logits_200"], batch["target_200"], batch["valid_200"])
@@ -210,6 +228,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if device_type == "cuda":
         torch.cuda.set_device(device)
     master = rank == 0
+    warp_on_device = resolve_image_warp(cfg.image_warp, device_type)
     amp_dtype = torch.bfloat16 if (cfg.amp == "bf16" or (cfg.amp == "auto" and device_type == "cuda")) else None
 
     # ---- the run folder and its state
@@ -240,7 +259,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
 
     # ---- data: each rank its share of the training set, re-shuffled each epoch
     common = dict(workers=cfg.workers, seed=cfg.seed, radar_filter=cfg.radar_filter, input_scale=cfg.input_scale,
-                  rank=rank, world_size=world)
+                  rank=rank, world_size=world, warp_on_device=warp_on_device)
     train_loader = build_loader(train_path, augment=True, batch_size=cfg.batch_size, shuffle=True, drop_last=True,
                                 limit=cfg.limit_train, **common)
     val_loader = build_loader(val_path, augment=False, batch_size=1, shuffle=False, drop_last=False,
@@ -310,7 +329,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         t_last = t_step = time.perf_counter()
         for micro, batch in enumerate(train_loader, start=micro_done):
             waited += time.perf_counter() - t_last
-            batch = to_device(batch, device)
+            batch = to_device(batch, device, train_loader.dataset.image_aug.final_size)
             boundary = (micro + 1) % accumulation == 0
             sync = contextlib.nullcontext() if (boundary or not distributed) else net.no_sync()
             with sync:

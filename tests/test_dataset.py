@@ -193,6 +193,36 @@ def test_uint8_images_normalised_by_the_model_equal_the_float_images(store) -> N
         Car1Dataset(store, image_dtype="float16")
 
 
+def test_device_warp_of_stored_images_equals_the_loader_warp(store, group) -> None:
+    """warp_images=False ships the decoded stored JPEGs; finish_images (grid_sample with the
+    same A) gives the loader's own network images within OpenCV's 1/32-pixel weight rounding."""
+    from car1_data.conventions import IMAGENET_MEAN, IMAGENET_STD
+    from car1_data.device_images import finish_images
+
+    on_cpu = Car1Dataset(store, augment=True, seed=4, image_dtype="uint8")
+    for_device = Car1Dataset(store, augment=True, seed=4, warp_images=False)
+    samples = [for_device[(2, i)] for i in (0, 1)]
+    row = int(for_device.rows[0])
+    stored = samples[0]["stored_images"]
+    assert "images" not in samples[0] and stored.shape == (6, 562, 1000, 3) and stored.dtype == np.uint8
+    blob = np.asarray(group["camera/jpeg"][row, 3, : int(group["camera/jpeg_size"][row, 3])])
+    np.testing.assert_array_equal(stored[3], cv2.cvtColor(cv2.imdecode(blob, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB))
+    reference = collate([on_cpu[(2, i)] for i in (0, 1)])
+    batch = collate(samples)
+    for key in ("image_transform", "cam_to_ego", "target_200", "radar_points"):
+        assert torch.equal(batch[key], reference[key]), key
+    finished = finish_images(batch, (800, 320))
+    assert "stored_images" not in finished and finished["images"].shape == (2, 6, 3, 320, 800)
+    grey = finished["images"] * torch.tensor(IMAGENET_STD).view(3, 1, 1) * 255 + torch.tensor(IMAGENET_MEAN).view(3, 1, 1) * 255
+    difference = (grey - reference["images"].float()).abs()
+    assert float(difference.mean()) < 0.5 and float(difference.max()) < 6.0, (float(difference.mean()), float(difference.max()))
+    # a wrong A is not within that: the flip of camera 0 undone
+    wrong = dict(batch, image_transform=batch["image_transform"].clone())
+    wrong["image_transform"][:, :, 0, 2] += 4.0  # four pixels to the right
+    moved = finish_images(wrong, (800, 320))["images"] * torch.tensor(IMAGENET_STD).view(3, 1, 1) * 255
+    assert float((moved + torch.tensor(IMAGENET_MEAN).view(3, 1, 1) * 255 - reference["images"].float()).abs().mean()) > 2.0
+
+
 def test_decoder_gives_the_pixels_of_cv2_imdecode(store, group) -> None:
     """simplejpeg into a reused buffer vs OpenCV's decoder (both libjpeg-turbo, exact)."""
     dataset = Car1Dataset(store)

@@ -75,6 +75,21 @@ def test_resume_continues_exactly(cache, tmp_path):
         train(_config(cache, tmp_path / "resumed", epochs=2, resume=True, mode="radar"))
 
 
+def test_device_image_warp_trains_like_the_loader_warp(cache, tmp_path):
+    """--image-warp device (the default on CUDA) ships stored images and warps them on the
+    training device; one step lands where the loader-warped step does (Adam's first step moves
+    each weight by about lr, so a few sign flips of ~0 gradients differ by up to 2 lr)."""
+    on_cpu = train(_config(cache, tmp_path / "cpu", epochs=1, max_steps=1, limit_train=2, image_warp="cpu"))
+    on_device = train(_config(cache, tmp_path / "device", epochs=1, max_steps=1, limit_train=2, image_warp="device"))
+    assert on_cpu["step"] == on_device["step"] == 1
+    a, b = _params(tmp_path / "cpu" / "last.pt"), _params(tmp_path / "device" / "last.pt")
+    weights = [k for k in a if a[k].is_floating_point() and "running_" not in k]  # BN statistics follow the pixels
+    worst = max(float((a[k] - b[k]).abs().max()) for k in weights)
+    assert worst <= 2.5 * 3e-4, worst
+    with pytest.raises(Car1InputError, match="--image-warp"):
+        train(_config(cache, tmp_path / "bad", image_warp="gpu"))
+
+
 DDP_SCRIPT = textwrap.dedent(
     """
     import json, os, sys
