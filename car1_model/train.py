@@ -354,7 +354,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 if master:
                     row = {"kind": "train", "step": step, "epoch": epoch, "lr": lr, **parts,
                            "grad_norm": grad_norm.item(), "samples_per_s": samples / max(now - t_step, 1e-9),
-                           "data_wait_s": waited}
+                           "data_wait_s": waited, "step_s": now - t_step}
+                    if device_type == "cuda":
+                        row["peak_memory_gib"] = torch.cuda.max_memory_allocated(device) / 2**30
                     log.write(json.dumps(row) + "\n")
                     log.flush()
                     bar.set_postfix(loss=f"{parts['total']:.3f}", lr=f"{lr:.2e}")
