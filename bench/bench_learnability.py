@@ -145,13 +145,24 @@ def main() -> None:
                 running.remove((mode, process))
                 if process.returncode != 0:
                     raise SystemExit(f"training {mode} failed: see {work / f'train-{mode}.log'}")
-    t_train = time.perf_counter() - started - t_data
+    timing = work / "train-minutes.json"  # kept for --skip-train reports
+    if not args.skip_train:
+        timing.write_text(json.dumps({"minutes": (time.perf_counter() - started - t_data) / 60, "parallel": args.parallel}))
+    trained = json.loads(timing.read_text()) if timing.exists() else None
     results: dict[str, dict] = {}
     for mode in modes:
         out = work / f"eval-{mode}.json"
         subprocess.run([*car1, "eval", "--cache", str(cache / "val.zarr"), "--checkpoint", str(work / f"run-{mode}" / "best.pt"),
                         "--out", str(out), "--workers", "1"], check=True, env=env)
         results[mode] = json.loads(out.read_text())
+    dropped: dict[str, dict] = {}
+    if "fusion" in modes:  # sensor failure: the fusion model with one sensor dropped
+        for drop in ("camera", "radar"):
+            out = work / f"eval-fusion-drop-{drop}.json"
+            subprocess.run([*car1, "eval", "--cache", str(cache / "val.zarr"), "--checkpoint",
+                            str(work / "run-fusion" / "best.pt"), "--out", str(out), "--workers", "1", "--drop", drop],
+                           check=True, env=env)
+            dropped[drop] = json.loads(out.read_text())
     trivial = trivial_baselines(cache / "train.zarr", cache / "val.zarr")
     best_trivial = max(trivial.values())
     probe = geometry_probe(cache, args.input_scale)
@@ -163,6 +174,9 @@ def main() -> None:
     rows = [f"| tiny, {mode} ({settings(mode)}) | {r['iou']['vehicle']:.1f} | {r['iou']['vehicle_all']:.1f} | "
             f"{r['iou'].get('vehicle@0-20m', float('nan')):.1f} | {r['iou']['vehicle'] / max(best_trivial, 1e-9):.1f}x |"
             for mode, r in results.items()]
+    rows += [f"| tiny, fusion model evaluated with --drop {drop} | {r['iou']['vehicle']:.1f} | {r['iou']['vehicle_all']:.1f} | "
+             f"{r['iou'].get('vehicle@0-20m', float('nan')):.1f} | {r['iou']['vehicle'] / max(best_trivial, 1e-9):.1f}x |"
+             for drop, r in dropped.items()]
     rows += [f"| {name} | {value:.1f} | | | {value / max(best_trivial, 1e-9):.1f}x |" for name, value in probe.items()]
     rows += [f"| trivial: {name} | {value:.1f} | | | |" for name, value in trivial.items()]
     val_samples = results[modes[0]]["samples"]
@@ -172,7 +186,7 @@ def main() -> None:
         f"({args.val_scenes} scenes held out as val, {val_samples} val samples), prepared with 7 radar sweeps; "
         f"tiny preset trained with `car1 train` (settings per row, from each run's config.json), input scale "
         f"{args.input_scale} ({int(320 * args.input_scale)}x{int(800 * args.input_scale)} crops), CPU, no pretrained weights. "
-        f"Data {t_data / 60:.1f} min" + ("" if args.skip_train else f", training {t_train / 60:.1f} min ({args.parallel} modes at once, one thread each)") + ". "
+        f"Data {t_data / 60:.1f} min" + (f", training {trained['minutes']:.1f} min ({trained['parallel']} modes at once, one thread each)" if trained else "") + ". "
         f"{machine_line()}.\n\n"
         "| model | vehicle IoU (vis >= 2) | all vehicles | 0-20 m | vs best trivial |\n| --- | --- | --- | --- | --- |\n"
         + "\n".join(rows)

@@ -13,7 +13,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, DistributedSampler, Sampler
+from torch.utils.data import DataLoader, DistributedSampler, Sampler, default_collate
 
 from car1_data.dataset import LABEL_GRIDS, Car1Dataset
 from car1_data.errors import Car1InputError
@@ -28,7 +28,9 @@ def collate(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """The batch contract: stacked tensors, radar concatenated with per-sample end offsets
     (Pointcept's ``offset``: sample b owns rows offsets[b-1]:offsets[b]), tokens as a list."""
     keys = BATCH_KEYS_STACKED + tuple(k for k in IMAGE_KEYS if k in samples[0])
-    batch: dict[str, Any] = {key: torch.from_numpy(np.stack([s[key] for s in samples])) for key in keys}
+    # torch's default_collate stacks tensors straight into shared memory inside a worker, so
+    # handing the batch to the main process costs no further copy of its images
+    batch: dict[str, Any] = {key: default_collate([torch.from_numpy(s[key]) for s in samples]) for key in keys}
     batch["radar_points"] = torch.from_numpy(np.concatenate([s["radar_points"] for s in samples]))
     batch["radar_features"] = torch.from_numpy(np.concatenate([s["radar_features"] for s in samples]))
     batch["radar_offsets"] = torch.from_numpy(np.cumsum([len(s["radar_points"]) for s in samples]).astype(np.int64))
