@@ -9,7 +9,7 @@ sweeps per radar (as CaR1 trains), both prepared under the temp dir:
 
 1. car1's loader, train augmentations: decoded stored images with the warp left to the GPU
    (what car1 train does on CUDA), warped uint8 images (what it does on a CPU), warped float32
-   normalised images; 0 / 1 / 2 workers (best of 2 epochs after a warm-up);
+   normalised images; 0 / 1 / 2 workers (best of 3 epochs after a warm-up);
 2. a devkit on-the-fly loader making the same sample from the raw dataroot the way
    SimpleBEV- / bevradar-style projects do: PIL decode of the 1600x900 JPEG, resize, crop,
    flip, rotate; ``RadarPointCloud.from_file_multisweep`` per radar; ``get_boxes`` moved to
@@ -198,31 +198,58 @@ def synthetic_store() -> tuple[Path, str, str]:
     from car1_data.prepare import PrepareOptions, prepare
     from car1_data.synth import SynthConfig, generate_world
 
-    root = Path(tempfile.gettempdir()) / "car1_bench_loader_synth"
+    root = Path(tempfile.gettempdir()) / "car1_bench_loader_synth32"
     world = root / "world"
     if not (world / "car1_synth_complete.json").exists():
-        generate_world(world, SynthConfig(scenes=2, samples_per_scene=12), overwrite=True)
+        generate_world(world, SynthConfig(scenes=2, samples_per_scene=16), overwrite=True)
     prepare(PrepareOptions(dataroot=str(world), version="v1.0-trainval", split="all", out=str(root / "cache"),
                            radar_sweeps=7, progress=False))
     return root / "cache" / "all.zarr", str(world), "v1.0-trainval"
 
 
+CAR1_RUNS = (("stored", 0), ("stored", 1), ("stored", 2), ("stored", "2 threads"), ("uint8", 0), ("uint8", 1),
+             ("uint8", 2), ("uint8", "2 threads"), ("float32", 0), ("float32", 2))
+
+
+def car1_rates(datasets: dict, n: int, batch_size: int) -> dict:
+    rates = {}
+    for name, workers in CAR1_RUNS:
+        threads = isinstance(workers, str)
+        loader = make_loader(datasets[name], batch_size, shuffle=False, num_workers=2 if threads else workers,
+                             pin_memory=False, worker_type="thread" if threads else "process")
+        epoch_seconds(loader, 0)  # warm-up: worker start, page cache
+        rates[name, workers] = n / min(epoch_seconds(loader, epoch) for epoch in (1, 2, 3))
+        if threads:
+            loader.close()
+        del loader
+    return rates
+
+
+def devkit_rates(nusc, dataset: Car1Dataset, n: int, batch_size: int, sweeps: int) -> dict:
+    rates = {}
+    for workers in (0, 2):
+        devkit_set = DevkitOnTheFlyDataset(nusc, dataset, epoch=1, sweeps=sweeps)
+        extra = dict(persistent_workers=True, worker_init_fn=worker_init) if workers else {}
+        loader = DataLoader(devkit_set, batch_size=batch_size, num_workers=workers, collate_fn=collate, **extra)
+        epoch_seconds(loader, 0)  # warm-up as for car1: worker start, the raw files in the page cache
+        rates["devkit", workers] = n / min(epoch_seconds(loader, 1), epoch_seconds(loader, 1))
+        del loader
+    rates["bound", 0] = n / jpeg_bound_seconds(dataset, "car1", repeats=3)
+    rates["bound cv2", 0] = n / jpeg_bound_seconds(dataset, "cv2", repeats=3)
+    return rates
+
+
 def measure(store: Path, dataroot: str, version: str, sweeps: int, samples: int, batch_size: int,
-            rss_epochs: int) -> dict:
-    """Every contender on the first ``samples`` samples of ``store``: samples/s by row name."""
+            rss_epochs: int, rounds: int) -> dict:
+    """Every contender on the first ``samples`` samples of ``store``: samples/s by row name,
+    the best of ``rounds`` rounds that each measure every contender once (the VM's speed
+    drifts; interleaving keeps a slow phase from landing on one contender only)."""
     configs = {"uint8": dict(image_dtype="uint8"), "float32": dict(image_dtype="float32"),
                "stored": dict(warp_images=False)}
     datasets = {name: Car1Dataset(store, augment=True, seed=0, sample_indices=range(samples), **options)
                 for name, options in configs.items()}
     dataset = datasets["uint8"]
     n = len(dataset)
-    rates: dict[tuple[str, int], float] = {}
-    for name, workers in (("stored", 0), ("stored", 1), ("stored", 2), ("uint8", 0), ("uint8", 1), ("uint8", 2),
-                          ("float32", 0), ("float32", 2)):
-        loader = make_loader(datasets[name], batch_size, shuffle=False, num_workers=workers, pin_memory=False)
-        epoch_seconds(loader, 0)  # warm-up: worker start, page cache
-        rates[name, workers] = n / min(epoch_seconds(loader, 1), epoch_seconds(loader, 2))
-        del loader
 
     # before the devkit is loaded: workers forked from a process holding its tables would
     # show copy-on-write growth that is the devkit's, not the loader's
@@ -237,15 +264,10 @@ def measure(store: Path, dataroot: str, version: str, sweeps: int, samples: int,
     from nuscenes.nuscenes import NuScenes
 
     nusc = NuScenes(version=version, dataroot=dataroot, verbose=False)
-    for workers in (0, 2):
-        devkit_set = DevkitOnTheFlyDataset(nusc, dataset, epoch=1, sweeps=sweeps)
-        extra = dict(persistent_workers=True, worker_init_fn=worker_init) if workers else {}
-        loader = DataLoader(devkit_set, batch_size=batch_size, num_workers=workers, collate_fn=collate, **extra)
-        epoch_seconds(loader, 0)  # warm-up as for car1: worker start, the raw files in the page cache
-        rates["devkit", workers] = n / epoch_seconds(loader, 1)
-        del loader
-    rates["bound", 0] = n / jpeg_bound_seconds(dataset, "car1")
-    rates["bound cv2", 0] = n / jpeg_bound_seconds(dataset, "cv2")
+    rates: dict = {}
+    for _ in range(rounds):
+        for key, rate in {**car1_rates(datasets, n, batch_size), **devkit_rates(nusc, dataset, n, batch_size, sweeps)}.items():
+            rates[key] = max(rates.get(key, 0.0), rate)
     # the two loaders make the same images: mean |difference| (0..255) on the first sample
     ours_images = datasets["float32"][(1, 0)]["images"]
     devkit_images = DevkitOnTheFlyDataset(nusc, dataset, epoch=1, sweeps=sweeps)[0]["images"]
@@ -259,9 +281,11 @@ ROWS = (
     (("stored", 0), "car1, image warp on the GPU (`car1 train` on CUDA), 0 workers"),
     (("stored", 1), "car1, image warp on the GPU, 1 worker"),
     (("stored", 2), "car1, image warp on the GPU, 2 workers"),
+    (("stored", "2 threads"), "car1, image warp on the GPU, 2 loader threads (`--loader thread`)"),
     (("uint8", 0), "car1, warped uint8 images (`car1 train` on CPU), 0 workers"),
     (("uint8", 1), "car1, warped uint8 images, 1 worker"),
     (("uint8", 2), "car1, warped uint8 images, 2 workers"),
+    (("uint8", "2 threads"), "car1, warped uint8 images, 2 loader threads"),
     (("float32", 0), "car1, warped float32 normalised images, 0 workers"),
     (("float32", 2), "car1, warped float32 normalised images, 2 workers"),
     (("devkit", 0), "devkit on-the-fly (float32 normalised), 0 workers"),
@@ -281,9 +305,11 @@ def report(title: str, m: dict) -> str:
         "| --- | --- | --- | --- |",
         table,
         "",
-        f"- vs the devkit loader at the same worker count (0 / 2 workers): GPU warp {r['stored', 0] / r['devkit', 0]:.1f}x / "
-        f"{r['stored', 2] / r['devkit', 2]:.1f}x; warped uint8 {r['uint8', 0] / r['devkit', 0]:.1f}x / "
-        f"{r['uint8', 2] / r['devkit', 2]:.1f}x; warped float32 {r['float32', 0] / r['devkit', 0]:.1f}x / "
+        f"- vs the devkit loader at the same parallelism (in process / 2 worker processes / car1's 2 loader threads "
+        f"vs the devkit's 2 worker processes): GPU warp {r['stored', 0] / r['devkit', 0]:.1f}x / "
+        f"{r['stored', 2] / r['devkit', 2]:.1f}x / {r['stored', '2 threads'] / r['devkit', 2]:.1f}x; warped uint8 "
+        f"{r['uint8', 0] / r['devkit', 0]:.1f}x / {r['uint8', 2] / r['devkit', 2]:.1f}x / "
+        f"{r['uint8', '2 threads'] / r['devkit', 2]:.1f}x; warped float32 {r['float32', 0] / r['devkit', 0]:.1f}x / "
         f"{r['float32', 2] / r['devkit', 2]:.1f}x (goal: at least 10x).",
         f"- time per sample in one process vs the JPEG bound on one core: GPU warp {r['bound', 0] / r['stored', 0]:.2f}x, "
         f"warped uint8 {r['bound', 0] / r['uint8', 0]:.2f}x, warped float32 {r['bound', 0] / r['float32', 0]:.2f}x "
@@ -300,22 +326,27 @@ def report(title: str, m: dict) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--samples", type=int, default=24)
+    parser.add_argument("--samples", type=int, default=32)
     parser.add_argument("--batch-size", type=int, default=2)
     parser.add_argument("--rss-epochs", type=int, default=6)
+    parser.add_argument("--rounds", type=int, default=2)
     args = parser.parse_args()
     cv2.setNumThreads(1)  # in-process runs use one core, as each worker does
     torch.set_num_threads(1)
-    real = measure(*real_store(), sweeps=1, samples=args.samples, batch_size=args.batch_size, rss_epochs=args.rss_epochs)
-    synthetic = measure(*synthetic_store(), sweeps=7, samples=args.samples, batch_size=args.batch_size, rss_epochs=0)
+    real = measure(*real_store(), sweeps=1, samples=args.samples, batch_size=args.batch_size, rss_epochs=args.rss_epochs,
+                   rounds=args.rounds)
+    synthetic = measure(*synthetic_store(), sweeps=7, samples=args.samples, batch_size=args.batch_size, rss_epochs=0,
+                        rounds=args.rounds)
     load = os.getloadavg()[0]
     markdown = (
         "## Training loader vs a devkit on-the-fly loader\n\n"
         f"`bench/bench_loader.py`, one run: {args.samples} samples of each store, train augmentations (CaR1's: resize "
         "0.47-0.625, crop 320x800, flip, ±5.4°; BEV ±45°, 0.9-1.1, flips, N(0, 0.5 m)), batch "
         f"{args.batch_size}; both loaders make the same samples with the same augmentation draws; after a warm-up "
-        f"epoch, car1 best of 2 epochs, devkit 1 epoch, bound best of 2 passes. {machine_line()}; load average "
-        f"{load:.1f} at the end (read the ratios).\n\n"
+        f"epoch, car1 best of 3 epochs, devkit best of 2, bound best of 3 passes, each the best of {args.rounds} rounds "
+        "that measure every contender in turn (this VM's speed drifts by up to ~30 % between runs: read the ratios). "
+        f"{machine_line()}; load average "
+        f"{load:.1f} at the end.\n\n"
         "The devkit loader makes each sample from the raw dataroot as SimpleBEV- / bevradar-style projects do: PIL "
         "decode of the 1600x900 JPEG, resize, crop, flip, rotate, normalise; `RadarPointCloud.from_file_multisweep` "
         "per radar; `get_boxes` moved to the ego frame; labels rasterised. car1 reads the prepared store. "
@@ -323,7 +354,10 @@ def main() -> None:
         "normalisation left to the GPU, which is what `car1 train` and `car1 eval` do on CUDA (`--image-warp auto`); "
         "warped uint8 images, normalised by the model (what they do on a CPU); warped float32 normalised images "
         "(`Car1Dataset`'s default, for other consumers). The GPU's share of the first (a bilinear resampling of "
-        "6 x 320 x 800 pixels per sample) is not in these CPU figures.\n\n"
+        "6 x 320 x 800 pixels per sample) is not in these CPU figures. Workers are DataLoader processes (the "
+        "default) or, with `--loader thread`, threads of the training process (`ThreadLoader`: the decode, warp and "
+        "zstd release the GIL; no batch is copied through shared memory, which costs ~1 ms per MB of fresh "
+        "shared memory here).\n\n"
         + report("nuScenes-real, v1.0-mini val (1 radar sweep: the slice has no sweep files)", real)
         + "\n\n"
         + report("Synthetic world (`car1 synth`, 1600x900 JPEGs), 7 radar sweeps per radar as CaR1 trains", synthetic)

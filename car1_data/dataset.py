@@ -18,6 +18,7 @@ same seed, epoch and index give the same sample whichever worker (or how many) l
 from __future__ import annotations
 
 import os
+import threading
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Sequence
@@ -185,6 +186,31 @@ def _read_shards(path: Path, array: Any) -> np.ndarray:
     return out
 
 
+_PROCESS_STATE_LOCK = threading.Lock()
+
+
+class _ProcessState:
+    """What a process opens of a store: the zarr group, one ShardRowReader per array (their
+    shard indexes cached), and scratch buffers per thread (loader threads share the rest)."""
+
+    def __init__(self, store_path: str):
+        self.pid = os.getpid()
+        self.store_path = store_path
+        self.group = open_store(store_path)
+        self.readers: dict[str, ShardRowReader] = {}
+        self.lock = threading.Lock()
+        self.scratch = threading.local()
+
+    def reader(self, name: str) -> ShardRowReader:
+        reader = self.readers.get(name)
+        if reader is None:
+            with self.lock:
+                reader = self.readers.get(name)
+                if reader is None:
+                    reader = self.readers[name] = ShardRowReader(self.store_path, name, self.group[name])
+        return reader
+
+
 @dataclass(frozen=True)
 class StoreTables:
     """The small per-sample arrays of a store, as flat numpy (indexed by store row).
@@ -289,11 +315,7 @@ class Car1Dataset(Dataset):
                 raise Car1InputError(f"sample_indices: positions must be in 0..{len(rows) - 1} (the store's valid samples)")
             rows = rows[positions]
         self.rows = rows
-        self._group: Any = None
-        self._arrays: dict[str, Any] = {}
-        self._readers: dict[str, ShardRowReader] = {}
-        self._scratch: dict[str, np.ndarray] = {}
-        self._arrays_pid = -1
+        self._process: _ProcessState | None = None
 
     # ------------------------------------------------------------------ plumbing
 
@@ -306,34 +328,34 @@ class Car1Dataset(Dataset):
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
-        # zarr handles and scratch buffers never cross processes
-        state["_group"], state["_arrays"], state["_readers"], state["_scratch"], state["_arrays_pid"] = None, {}, {}, {}, -1
+        state["_process"] = None  # zarr handles, readers and scratch buffers never cross processes
+        return state
+
+    def _state(self) -> "_ProcessState":
+        """This process's handles, made on first use (and again after a fork)."""
+        state = self._process
+        if state is None or state.pid != os.getpid():
+            with _PROCESS_STATE_LOCK:  # loader threads may arrive together
+                state = self._process
+                if state is None or state.pid != os.getpid():
+                    state = self._process = _ProcessState(self.store_path)
         return state
 
     def _array(self, name: str) -> Any:
         """A zarr array of the store, opened once per process (each open reads metadata: ~ms)."""
-        if self._arrays_pid != os.getpid():
-            self._group = open_store(self.store_path)
-            self._arrays, self._readers, self._scratch, self._arrays_pid = {}, {}, {}, os.getpid()
-        array = self._arrays.get(name)
-        if array is None:
-            array = self._arrays[name] = self._group[name]
-        return array
+        return self._state().reader(name).array
 
     def _row(self, name: str, row: int) -> np.ndarray:
         """One sample of a store array, read directly from its shard (see ShardRowReader)."""
-        array = self._array(name)  # also resets the per-process caches after a fork
-        reader = self._readers.get(name)
-        if reader is None:
-            reader = self._readers[name] = ShardRowReader(self.store_path, name, array)
-        return reader.row(row)
+        return self._state().reader(name).row(row)
 
     def _buffer(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
-        """A per-process uint8 scratch array, reused from sample to sample: a fresh multi-MB
-        array costs its page faults on every sample (a third of a warp's time)."""
-        buffer = self._scratch.get(name)
+        """A uint8 scratch array of this thread, reused from sample to sample: a fresh
+        multi-MB array costs its page faults on every sample (a third of a warp's time)."""
+        scratch = self._state().scratch.__dict__
+        buffer = scratch.get(name)
         if buffer is None or buffer.shape != shape:
-            buffer = self._scratch[name] = np.empty(shape, dtype=np.uint8)
+            buffer = scratch[name] = np.empty(shape, dtype=np.uint8)
         return buffer
 
     def decode_image(self, blob: np.ndarray, row: int, cam: int, out: np.ndarray | None = None) -> np.ndarray:

@@ -9,11 +9,14 @@ one replica when not distributed, seeded by (seed, epoch).
 """
 from __future__ import annotations
 
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from itertools import islice
 from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, DistributedSampler, Sampler, default_collate
+from torch.utils.data import BatchSampler, DataLoader, DistributedSampler, Sampler, default_collate
 
 from car1_data.dataset import LABEL_GRIDS, Car1Dataset
 from car1_data.errors import Car1InputError
@@ -96,11 +99,73 @@ class Car1Loader(DataLoader):
         self.sampler.set_epoch(epoch)
 
 
+class ThreadLoader:
+    """Batches made by a pool of threads in this process: no worker processes, so a batch
+    is never copied into shared memory and back (on a few cores that copy, ~1 ms per MB of
+    fresh shared memory, costs more than the decode it moves). The work that matters
+    releases the GIL (libjpeg-turbo, OpenCV, zstd), so threads scale with cores. Same
+    batches, in the same order, as the process loader; ``set_epoch``, ``sampler``, ``dataset``
+    and ``len`` as on a DataLoader. The pool persists across epochs."""
+
+    def __init__(self, dataset: Car1Dataset, batch_size: int, sampler: "EpochSampler", threads: int,
+                 drop_last: bool, pin_memory: bool, prefetch_factor: int = 2):
+        self.dataset = dataset
+        self.sampler = sampler
+        self.batch_size = batch_size
+        self.drop_last = drop_last
+        self.threads = threads
+        self.pin_memory = pin_memory
+        self.prefetch = max(1, threads * prefetch_factor)
+        self._pool: ThreadPoolExecutor | None = None
+
+    def set_epoch(self, epoch: int) -> None:
+        self.sampler.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return len(BatchSampler(self.sampler, self.batch_size, self.drop_last))
+
+    def _batch(self, indices: list) -> dict[str, Any]:
+        batch = collate([self.dataset[i] for i in indices])
+        if self.pin_memory:
+            batch = {k: v.pin_memory() if torch.is_tensor(v) else v for k, v in batch.items()}
+        return batch
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.threads, thread_name_prefix="car1-loader")
+        batches = iter(BatchSampler(self.sampler, self.batch_size, self.drop_last))
+        pending = deque(self._pool.submit(self._batch, b) for b in islice(batches, self.prefetch))
+        try:
+            while pending:
+                batch = pending.popleft().result()  # a worker's exception is raised here
+                pending.extend(self._pool.submit(self._batch, b) for b in islice(batches, 1))
+                yield batch
+        finally:  # an epoch left early: drop what was queued
+            for future in pending:
+                future.cancel()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def __del__(self) -> None:
+        self.close()
+
+
+WORKER_TYPES: tuple[str, ...] = ("process", "thread")
+
+
 def make_loader(dataset: Car1Dataset, batch_size: int, *, shuffle: bool = True, num_workers: int = 2,
                 seed: int | None = None, drop_last: bool = False, num_replicas: int | None = None,
                 rank: int | None = None, pin_memory: bool | None = None, persistent_workers: bool = True,
-                prefetch_factor: int = 2, multiprocessing_context: str | None = None) -> Car1Loader:
+                prefetch_factor: int = 2, multiprocessing_context: str | None = None,
+                worker_type: str = "process") -> Car1Loader | ThreadLoader:
     """A loader over ``dataset`` producing the batch contract of ``collate``.
+
+    ``worker_type``: ``"process"`` (torch DataLoader worker processes: isolates the loader
+    from the training loop's GIL) or ``"thread"`` (``ThreadLoader``: no inter-process copies;
+    faster on few cores). ``num_workers=0`` loads in the calling thread either way.
 
     Distributed: pass ``num_replicas`` and ``rank`` (or leave them None to take them from an
     initialised torch.distributed process group, else one replica). ``seed`` defaults to the
@@ -111,6 +176,8 @@ def make_loader(dataset: Car1Dataset, batch_size: int, *, shuffle: bool = True, 
         raise Car1InputError(f"batch_size {batch_size}: must be at least 1")
     if num_workers < 0:
         raise Car1InputError(f"num_workers {num_workers}: must be >= 0")
+    if worker_type not in WORKER_TYPES:
+        raise Car1InputError(f"worker_type {worker_type!r}: choose one of {', '.join(WORKER_TYPES)}")
     if num_replicas is None:
         distributed = torch.distributed.is_available() and torch.distributed.is_initialized()
         num_replicas = torch.distributed.get_world_size() if distributed else 1
@@ -121,10 +188,13 @@ def make_loader(dataset: Car1Dataset, batch_size: int, *, shuffle: bool = True, 
         base = DistributedSampler(dataset, num_replicas=num_replicas, rank=rank, shuffle=shuffle, seed=seed, drop_last=drop_last)
     else:  # evaluation order: no shuffle, no padding with repeated samples
         base = ShardSampler(len(dataset), num_replicas, rank)
+    pin = torch.cuda.is_available() if pin_memory is None else pin_memory
+    if worker_type == "thread" and num_workers > 0:
+        return ThreadLoader(dataset, batch_size, EpochSampler(base), num_workers, drop_last, pin, prefetch_factor)
     extra = {}
     if num_workers > 0:
         extra = dict(persistent_workers=persistent_workers, prefetch_factor=prefetch_factor,
                      multiprocessing_context=multiprocessing_context)
     return Car1Loader(dataset, batch_size=batch_size, sampler=EpochSampler(base), num_workers=num_workers,
-                      collate_fn=collate, pin_memory=torch.cuda.is_available() if pin_memory is None else pin_memory,
+                      collate_fn=collate, pin_memory=pin,
                       drop_last=drop_last, worker_init_fn=worker_init, **extra)

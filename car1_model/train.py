@@ -64,6 +64,7 @@ class TrainConfig:
     limit_val: int | None = None
     input_scale: float = 1.0  # network input size relative to CaR1's 320x800 crops (CPU demo: 0.4)
     image_warp: str = "auto"  # where images are warped: auto (device on CUDA, else cpu) | cpu | device
+    loader: str = "process"  # loader workers: process (DataLoader worker processes) | thread (ThreadLoader)
     amp: str = "auto"  # auto (bf16 on CUDA) | bf16 | off
     device: str = "auto"
     progress: bool = True
@@ -99,7 +100,7 @@ def image_aug_for_input_scale(scale: float) -> ImageAugConfig:
 
 def build_loader(path: Path, *, augment: bool, batch_size: int, shuffle: bool, drop_last: bool, workers: int,
                  seed: int, radar_filter: str, input_scale: float, limit: int | None = None, rank: int = 0,
-                 world_size: int = 1, warp_on_device: bool = False):
+                 world_size: int = 1, warp_on_device: bool = False, worker_type: str = "process"):
     """Dataset and loader over a store; ``limit`` keeps the first N valid samples. Images
     come as uint8 network inputs (the model normalises them on its device), or with
     ``warp_on_device`` as the decoded stored images (``finish_images`` warps them there)."""
@@ -109,7 +110,7 @@ def build_loader(path: Path, *, augment: bool, batch_size: int, shuffle: bool, d
     if limit is not None and limit < len(dataset):
         dataset = Car1Dataset(path, sample_indices=range(limit), **options)
     return make_loader(dataset, batch_size, shuffle=shuffle, num_workers=workers, seed=seed, drop_last=drop_last,
-                       num_replicas=world_size, rank=rank)
+                       num_replicas=world_size, rank=rank, worker_type=worker_type)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -229,6 +230,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         torch.cuda.set_device(device)
     master = rank == 0
     warp_on_device = resolve_image_warp(cfg.image_warp, device_type)
+    if cfg.loader not in ("process", "thread"):
+        raise Car1InputError(f"--loader {cfg.loader}: choose process or thread")
     amp_dtype = torch.bfloat16 if (cfg.amp == "bf16" or (cfg.amp == "auto" and device_type == "cuda")) else None
 
     # ---- the run folder and its state
@@ -259,7 +262,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
 
     # ---- data: each rank its share of the training set, re-shuffled each epoch
     common = dict(workers=cfg.workers, seed=cfg.seed, radar_filter=cfg.radar_filter, input_scale=cfg.input_scale,
-                  rank=rank, world_size=world, warp_on_device=warp_on_device)
+                  rank=rank, world_size=world, warp_on_device=warp_on_device, worker_type=cfg.loader)
     train_loader = build_loader(train_path, augment=True, batch_size=cfg.batch_size, shuffle=True, drop_last=True,
                                 limit=cfg.limit_train, **common)
     val_loader = build_loader(val_path, augment=False, batch_size=1, shuffle=False, drop_last=False,

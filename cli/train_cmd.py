@@ -37,6 +37,7 @@ def train_command(
     limit_train: int = typer.Option(None, "--limit-train", help="Use only the first N training samples."),
     limit_val: int = typer.Option(None, "--limit-val", help="Use only the first N validation samples."),
     input_scale: float = typer.Option(1.0, "--input-scale", help="Network input size relative to CaR1's 320x800 crops (the CPU demo uses 0.4)."),
+    loader: str = typer.Option("process", "--loader", help="Loader workers: process (DataLoader worker processes) or thread (threads of the training process: no inter-process copies, faster on few cores)."),
     image_warp: str = typer.Option("auto", "--image-warp", help="Where images are resized/cropped/rotated: auto (the GPU on CUDA, else the loader), cpu or device."),
     amp: str = typer.Option("auto", "--amp", help="auto (bf16 on CUDA), bf16 or off."),
     device: str = typer.Option("auto", "--device", help="auto, cuda or cpu."),
@@ -51,7 +52,7 @@ def train_command(
     from car1_model.train import TrainConfig, train
 
     for name, value, allowed in (("--mode", mode, ("fusion", "camera", "radar")), ("--preset", preset, ("full", "tiny")),
-                                 ("--amp", amp, ("auto", "bf16", "off")), ("--image-warp", image_warp, ("auto", "cpu", "device")), ("--radar-filter", radar_filter, ("devkit", "none"))):
+                                 ("--amp", amp, ("auto", "bf16", "off")), ("--image-warp", image_warp, ("auto", "cpu", "device")), ("--loader", loader, ("process", "thread")), ("--radar-filter", radar_filter, ("devkit", "none"))):
         if value not in allowed:
             from cli.common import fail
 
@@ -61,7 +62,7 @@ def train_command(
         batch_size=batch_size, effective_batch=effective_batch, lr=lr, weight_decay=weight_decay,
         warmup_epochs=warmup_epochs, grad_clip=grad_clip, workers=workers, seed=seed, train_split=train_split,
         val_split=val_split, radar_filter=radar_filter, resume=resume, max_steps=max_steps, limit_train=limit_train,
-        limit_val=limit_val, input_scale=input_scale, image_warp=image_warp, amp=amp, device=device))
+        limit_val=limit_val, input_scale=input_scale, image_warp=image_warp, loader=loader, amp=amp, device=device))
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"done: {result['step']} steps, best val vehicle IoU {result['best_iou']:.2f}, run folder {result['out']}")
 

@@ -312,6 +312,33 @@ def test_same_seed_epoch_index_same_batches_with_0_and_2_workers(store) -> None:
     assert not np.array_equal(other["bev_transform"], dataset[(1, 0)]["bev_transform"])
 
 
+@pytest.mark.parametrize("warp_images", [True, False])
+def test_thread_loader_gives_the_batches_of_the_in_process_loader(store, warp_images) -> None:
+    """Threads share the dataset (scratch buffers are per thread): same batches, same order,
+    over two epochs of a persistent pool; an epoch left early and a failing sample behave."""
+    dataset = Car1Dataset(store, augment=True, seed=9, sample_indices=range(6), image_dtype="uint8",
+                          warp_images=warp_images)
+    reference = make_loader(dataset, batch_size=2, num_workers=0, seed=9)
+    threaded = make_loader(dataset, batch_size=2, num_workers=3, seed=9, worker_type="thread")
+    assert len(threaded) == len(reference) == 3
+    for epoch in (1, 2):
+        reference.set_epoch(epoch)
+        threaded.set_epoch(epoch)
+        _assert_batches_equal(list(reference), list(threaded))
+    threaded.set_epoch(3)
+    next(iter(threaded))  # left early: the next epoch starts clean
+    threaded.set_epoch(1)
+    reference.set_epoch(1)
+    _assert_batches_equal(list(reference), list(threaded))
+    threaded.close()
+    broken = make_loader(Car1Dataset(store, sample_indices=range(4)), batch_size=2, num_workers=2, worker_type="thread")
+    broken.dataset.tables.jpeg_size[broken.dataset.rows[3]] = 100  # this dataset's copy: a truncated JPEG in batch 2
+    with pytest.raises(Car1InputError, match="cannot be decoded"):
+        list(broken)
+    with pytest.raises(Car1InputError, match="worker_type"):
+        make_loader(dataset, batch_size=2, worker_type="fiber")
+
+
 def test_distributed_sampler_shards_and_keeps_samples(store) -> None:
     dataset = Car1Dataset(store, augment=True, seed=3, sample_indices=range(8))
     single = make_loader(dataset, batch_size=2, num_workers=0, num_replicas=1, rank=0)
