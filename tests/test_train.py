@@ -88,6 +88,15 @@ def test_device_image_warp_trains_like_the_loader_warp(cache, tmp_path):
     assert worst <= 2.5 * 3e-4, worst
     with pytest.raises(Car1InputError, match="--image-warp"):
         train(_config(cache, tmp_path / "bad", image_warp="gpu"))
+    # loader threads make the very batches of the in-process loader: the same step exactly
+    threaded = train(_config(cache, tmp_path / "threads", epochs=1, max_steps=1, limit_train=2, image_warp="device",
+                             loader="thread", workers=2))
+    assert threaded["step"] == 1
+    c = _params(tmp_path / "threads" / "last.pt")
+    for name in b:
+        torch.testing.assert_close(b[name], c[name], rtol=0, atol=0, msg=name)
+    with pytest.raises(Car1InputError, match="--loader"):
+        train(_config(cache, tmp_path / "bad", loader="fibers"))
 
 
 DDP_SCRIPT = textwrap.dedent(
