@@ -382,6 +382,20 @@ class Car1Dataset(Dataset):
     # ------------------------------------------------------------------ a sample
 
     def __getitem__(self, key: int | tuple[int, int]) -> dict[str, Any]:
+        return self._sample(key)
+
+    def __getitems__(self, keys: Sequence[int | tuple[int, int]]) -> list[dict[str, Any]]:
+        """A batch's samples (torch's fetcher calls this). Without the warp, their decoded
+        images are decoded straight into one (B, 6, h, w, 3) array that ``collate`` passes on
+        without stacking (a 10-MB copy per sample saved)."""
+        sizes = {tuple(self.tables.image_size[self.rows[int(k[1] if isinstance(k, tuple) else k)]].ravel()) for k in keys}
+        if self.warp_images or len(sizes) != 1:
+            return [self._sample(k) for k in keys]
+        w, h = (int(v) for v in self.tables.image_size[self.rows[int(keys[0][1] if isinstance(keys[0], tuple) else keys[0])], 0])
+        batch_images = np.empty((len(keys), len(CAMERA_ORDER), h, w, 3), dtype=np.uint8)
+        return [self._sample(k, batch_images[i]) for i, k in enumerate(keys)]
+
+    def _sample(self, key: int | tuple[int, int], stored_out: np.ndarray | None = None) -> dict[str, Any]:
         epoch, index = (key if isinstance(key, tuple) else (self.epoch, key))
         if not 0 <= int(index) < len(self):
             raise IndexError(f"index {index} out of range for {len(self)} samples")
@@ -393,11 +407,12 @@ class Car1Dataset(Dataset):
         else:
             M = np.eye(4)
             image_params = [eval_image_augmentation(self.image_aug)] * len(CAMERA_ORDER)
-        return self.load(int(index), M, image_params, rng)
+        return self.load(int(index), M, image_params, rng, stored_out)
 
     def load(self, index: int, M: np.ndarray, image_params: Sequence[ImageAugParams],
-             rng: np.random.Generator | None = None) -> dict[str, Any]:
-        """Sample ``index`` under a given BEV transform M and per-camera image augmentations."""
+             rng: np.random.Generator | None = None, stored_out: np.ndarray | None = None) -> dict[str, Any]:
+        """Sample ``index`` under a given BEV transform M and per-camera image augmentations
+        (``stored_out``: where to decode the stored images when not warping)."""
         M = check_bev_transform(M)
         row = int(self.rows[index])
         tables = self.tables
@@ -412,7 +427,8 @@ class Car1Dataset(Dataset):
             if (tables.image_size[row] != stored_size).any():
                 raise Car1InputError(f"{self.store_path}: row {row} has cameras of different stored sizes; "
                                      "use warp_images=True")
-            images = np.empty((len(CAMERA_ORDER), stored_size[1], stored_size[0], 3), dtype=np.uint8)
+            shape = (len(CAMERA_ORDER), stored_size[1], stored_size[0], 3)
+            images = stored_out if stored_out is not None and stored_out.shape == shape else np.empty(shape, np.uint8)
             for cam, params in enumerate(image_params):
                 self.decode_image(blobs[cam, : sizes[cam]], row, cam, out=images[cam])
                 transforms[cam] = image_pixel_transform(params, stored_size)

@@ -27,13 +27,30 @@ BATCH_KEYS_STACKED = ("intrinsics", "image_transform", "cam_to_ego", "bev_transf
 IMAGE_KEYS = ("images", "stored_images")  # network inputs, or decoded stored images for the device warp
 
 
+def _rows_of_one_array(arrays: Sequence[np.ndarray]) -> np.ndarray | None:
+    """The (B, ...) array whose rows ``arrays`` are, in order, if they are exactly that (as
+    ``Car1Dataset.__getitems__`` decodes a batch's images); else None."""
+    base = arrays[0].base
+    if (base is None or not base.flags.c_contiguous or base.shape != (len(arrays), *arrays[0].shape)
+            or base.dtype != arrays[0].dtype):
+        return None
+    if any(a.base is not base or a.ctypes.data != base[i].ctypes.data for i, a in enumerate(arrays)):
+        return None
+    return base
+
+
 def collate(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """The batch contract: stacked tensors, radar concatenated with per-sample end offsets
     (Pointcept's ``offset``: sample b owns rows offsets[b-1]:offsets[b]), tokens as a list."""
     keys = BATCH_KEYS_STACKED + tuple(k for k in IMAGE_KEYS if k in samples[0])
-    # torch's default_collate stacks tensors straight into shared memory inside a worker, so
-    # handing the batch to the main process costs no further copy of its images
-    batch: dict[str, Any] = {key: default_collate([torch.from_numpy(s[key]) for s in samples]) for key in keys}
+    in_worker_process = torch.utils.data.get_worker_info() is not None
+    batch: dict[str, Any] = {}
+    for key in keys:
+        arrays = [s[key] for s in samples]
+        whole = None if in_worker_process else _rows_of_one_array(arrays)
+        # in a worker process torch's default_collate stacks straight into shared memory, so
+        # handing the batch over costs no further copy; in process, rows of one array need none
+        batch[key] = torch.from_numpy(whole) if whole is not None else default_collate([torch.from_numpy(a) for a in arrays])
     batch["radar_points"] = torch.from_numpy(np.concatenate([s["radar_points"] for s in samples]))
     batch["radar_features"] = torch.from_numpy(np.concatenate([s["radar_features"] for s in samples]))
     batch["radar_offsets"] = torch.from_numpy(np.cumsum([len(s["radar_points"]) for s in samples]).astype(np.int64))
@@ -125,7 +142,7 @@ class ThreadLoader:
         return len(BatchSampler(self.sampler, self.batch_size, self.drop_last))
 
     def _batch(self, indices: list) -> dict[str, Any]:
-        batch = collate([self.dataset[i] for i in indices])
+        batch = collate(self.dataset.__getitems__(indices))
         if self.pin_memory:
             batch = {k: v.pin_memory() if torch.is_tensor(v) else v for k, v in batch.items()}
         return batch

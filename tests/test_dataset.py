@@ -223,6 +223,20 @@ def test_device_warp_of_stored_images_equals_the_loader_warp(store, group) -> No
     assert float((moved + torch.tensor(IMAGENET_MEAN).view(3, 1, 1) * 255 - reference["images"].float()).abs().mean()) > 2.0
 
 
+def test_batch_images_decoded_into_one_array_are_collated_without_a_copy(store) -> None:
+    dataset = Car1Dataset(store, augment=True, seed=6, warp_images=False)
+    keys = [(1, 0), (1, 4), (1, 2)]
+    samples = dataset.__getitems__(keys)
+    batch, reference = collate(samples), collate([dataset[k] for k in keys])
+    assert np.shares_memory(batch["stored_images"].numpy(), samples[0]["stored_images"])
+    for key, value in reference.items():
+        assert (value == batch[key]) if key == "token" else torch.equal(value, batch[key]), key
+    # rows of one array in another order are not taken for a stacked batch
+    shuffled = [samples[1], samples[0], samples[2]]
+    assert not np.shares_memory(collate(shuffled)["stored_images"].numpy(), samples[0]["stored_images"])
+    assert torch.equal(collate(shuffled)["stored_images"][0], reference["stored_images"][1])
+
+
 def test_decoder_gives_the_pixels_of_cv2_imdecode(store, group) -> None:
     """simplejpeg into a reused buffer vs OpenCV's decoder (both libjpeg-turbo, exact)."""
     dataset = Car1Dataset(store)
