@@ -388,10 +388,11 @@ class Car1Dataset(Dataset):
         """A batch's samples (torch's fetcher calls this). Without the warp, their decoded
         images are decoded straight into one (B, 6, h, w, 3) array that ``collate`` passes on
         without stacking (a 10-MB copy per sample saved)."""
-        sizes = {tuple(self.tables.image_size[self.rows[int(k[1] if isinstance(k, tuple) else k)]].ravel()) for k in keys}
-        if self.warp_images or len(sizes) != 1:
+        positions = [int(k[1] if isinstance(k, tuple) else k) for k in keys]
+        sizes = self.tables.image_size[self.rows[positions]]  # (B, 6, 2) stored (w, h)
+        if self.warp_images or not positions or (sizes != sizes[0, 0]).any():
             return [self._sample(k) for k in keys]
-        w, h = (int(v) for v in self.tables.image_size[self.rows[int(keys[0][1] if isinstance(keys[0], tuple) else keys[0])], 0])
+        w, h = (int(v) for v in sizes[0, 0])
         batch_images = np.empty((len(keys), len(CAMERA_ORDER), h, w, 3), dtype=np.uint8)
         return [self._sample(k, batch_images[i]) for i, k in enumerate(keys)]
 

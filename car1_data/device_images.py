@@ -22,6 +22,13 @@ import torch.nn.functional as F
 from car1_data.conventions import IMAGENET_MEAN, IMAGENET_STD
 
 
+def imagenet_normalise(images: torch.Tensor) -> torch.Tensor:
+    """RGB values in 0..255 (any dtype, channels at dim -3) -> float32 ImageNet-normalised."""
+    mean = torch.tensor(IMAGENET_MEAN, device=images.device).view(3, 1, 1) * 255.0
+    scale = 1.0 / (torch.tensor(IMAGENET_STD, device=images.device).view(3, 1, 1) * 255.0)
+    return (images.float() - mean) * scale
+
+
 def warp_stored_images(stored: torch.Tensor, image_transform: torch.Tensor, final_size: tuple[int, int],
                        normalise: bool = True) -> torch.Tensor:
     """(B, N, Hs, Ws, 3) uint8 RGB stored images and their A (B, N, 3, 3), stored pixel ->
@@ -39,11 +46,7 @@ def warp_stored_images(stored: torch.Tensor, image_transform: torch.Tensor, fina
     gy = (at[..., 1] + 0.5) * (2.0 / hs) - 1.0
     grid = torch.stack([gx, gy], -1).view(b * n, height, width, 2)
     out = F.grid_sample(source, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    if normalise:
-        mean = torch.tensor(IMAGENET_MEAN, device=out.device).view(1, 3, 1, 1) * 255.0
-        scale = 1.0 / (torch.tensor(IMAGENET_STD, device=out.device).view(1, 3, 1, 1) * 255.0)
-        out = (out - mean) * scale
-    return out.view(b, n, 3, height, width)
+    return (imagenet_normalise(out) if normalise else out).view(b, n, 3, height, width)
 
 
 def finish_images(batch: dict[str, Any], final_size: tuple[int, int]) -> dict[str, Any]:

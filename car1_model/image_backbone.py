@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from car1_data.conventions import IMAGENET_MEAN, IMAGENET_STD
+from car1_data.device_images import imagenet_normalise
 from car1_data.errors import Car1InputError
 
 from .config import ImageBackboneConfig
@@ -21,9 +21,7 @@ def normalise_images(images: torch.Tensor) -> torch.Tensor:
     loader ships uint8: 4x fewer bytes to collate, pin and copy than float32)."""
     if images.dtype != torch.uint8:
         raise TypeError(f"normalise_images expects uint8 images, got {images.dtype}")
-    mean = torch.tensor(IMAGENET_MEAN, device=images.device).view(3, 1, 1) * 255.0
-    scale = 1.0 / (torch.tensor(IMAGENET_STD, device=images.device).view(3, 1, 1) * 255.0)
-    return (images.float() - mean) * scale
+    return imagenet_normalise(images)
 
 
 def create_backbone(cfg: ImageBackboneConfig) -> nn.Module:

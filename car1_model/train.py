@@ -30,7 +30,7 @@ from car1_data.errors import Car1InputError
 from car1_data.augment import ImageAugConfig
 from car1_data.dataset import Car1Dataset
 from car1_data.device_images import finish_images
-from car1_data.loader import make_loader
+from car1_data.loader import WORKER_TYPES, make_loader
 from car1_data.store import open_store
 
 from .car1 import CaR1, count_parameters
@@ -230,8 +230,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         torch.cuda.set_device(device)
     master = rank == 0
     warp_on_device = resolve_image_warp(cfg.image_warp, device_type)
-    if cfg.loader not in ("process", "thread"):
-        raise Car1InputError(f"--loader {cfg.loader}: choose process or thread")
+    if cfg.loader not in WORKER_TYPES:
+        raise Car1InputError(f"--loader {cfg.loader}: choose one of {', '.join(WORKER_TYPES)}")
     amp_dtype = torch.bfloat16 if (cfg.amp == "bf16" or (cfg.amp == "auto" and device_type == "cuda")) else None
 
     # ---- the run folder and its state
