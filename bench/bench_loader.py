@@ -35,8 +35,6 @@ from torch.utils.data import DataLoader
 
 from bench.report import machine_line, write_section
 from car1_data.augment import (
-    BevAugConfig,
-    ImageAugConfig,
     bev_transform,
     check_bev_transform,
     image_pixel_transform,
@@ -56,7 +54,7 @@ from car1_data.conventions import (
     REF_CHANNEL,
     transform_from_record,
 )
-from car1_data.dataset import IMAGE_DTYPES, Car1Dataset
+from car1_data.dataset import Car1Dataset
 from car1_data.loader import collate, make_loader, worker_init
 
 REPO = Path(__file__).resolve().parents[1]

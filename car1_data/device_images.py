@@ -29,11 +29,10 @@ def imagenet_normalise(images: torch.Tensor) -> torch.Tensor:
     return (images.float() - mean) * scale
 
 
-def warp_stored_images(stored: torch.Tensor, image_transform: torch.Tensor, final_size: tuple[int, int],
-                       normalise: bool = True) -> torch.Tensor:
+def warp_stored_images(stored: torch.Tensor, image_transform: torch.Tensor, final_size: tuple[int, int]) -> torch.Tensor:
     """(B, N, Hs, Ws, 3) uint8 RGB stored images and their A (B, N, 3, 3), stored pixel ->
-    network pixel, to (B, N, 3, H, W) float32 network inputs of ``final_size`` = (W, H):
-    ImageNet-normalised when ``normalise``, else RGB in 0..255."""
+    network pixel, to (B, N, 3, H, W) float32 ImageNet-normalised network inputs of
+    ``final_size`` = (W, H)."""
     b, n, hs, ws, _ = stored.shape
     width, height = final_size
     source = stored.flatten(0, 1).permute(0, 3, 1, 2).float()  # (BN, 3, Hs, Ws)
@@ -46,7 +45,7 @@ def warp_stored_images(stored: torch.Tensor, image_transform: torch.Tensor, fina
     gy = (at[..., 1] + 0.5) * (2.0 / hs) - 1.0
     grid = torch.stack([gx, gy], -1).view(b * n, height, width, 2)
     out = F.grid_sample(source, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-    return (imagenet_normalise(out) if normalise else out).view(b, n, 3, height, width)
+    return imagenet_normalise(out).view(b, n, 3, height, width)
 
 
 def finish_images(batch: dict[str, Any], final_size: tuple[int, int]) -> dict[str, Any]:

@@ -190,8 +190,8 @@ def plot_curves(metrics_path: Path, png_path: Path) -> None:
 @torch.no_grad()
 def validate(model: torch.nn.Module, loader, device: torch.device, amp_dtype, distributed: bool,
              modality: str | None = None, progress: bool = False) -> dict[str, float]:
-    final_size = loader.dataset.image_aug.final_size
     """IoU summed over the loader's samples (all ranks' sums added before dividing)."""
+    final_size = loader.dataset.image_aug.final_size
     model.eval()
     metric = VehicleIoU()
     for batch in tqdm(loader, desc="val", unit="batch", disable=not progress, leave=False, dynamic_ncols=True):

@@ -3,7 +3,6 @@ then the tables, splits and the completion marker, in a temporary folder renamed
 place at the end, so a half-written world never looks complete."""
 from __future__ import annotations
 
-import json
 import multiprocessing as mp
 import os
 import shutil

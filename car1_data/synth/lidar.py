@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from car1_data.conventions import invert
 from car1_data.synth import world as W
 
 ELEVATIONS = np.radians(np.linspace(-30.67, 10.67, 32))
