@@ -23,6 +23,22 @@ def real_nusc(real_dataroot):
     return NuScenes(version=REAL_VERSION, dataroot=str(real_dataroot), verbose=False)
 
 
+@pytest.fixture(scope="session")
+def train_cache(real_dataroot, tmp_path_factory) -> Path:
+    """A cache for training tests: train.zarr and val.zarr, 6 real samples each (the
+    mini_val and val splits of the slice: two different scenes), 1 radar sweep."""
+    import os
+
+    from car1_data.prepare import PrepareOptions, prepare
+
+    out = tmp_path_factory.mktemp("cache")
+    for split in ("mini_val", "val"):
+        prepare(PrepareOptions(dataroot=str(real_dataroot), version=REAL_VERSION, split=split, out=str(out),
+                               radar_sweeps=1, limit=6, workers=1, progress=False))
+    os.rename(out / "mini_val.zarr", out / "train.zarr")
+    return out
+
+
 # --------------------------------------------------------------------------- synthetic world
 
 SYNTH_TEST_CONFIG = dict(seed=7, scenes=2, samples_per_scene=8, objects_per_scene=40, version="v1.0-trainval",

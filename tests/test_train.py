@@ -13,23 +13,15 @@ import pytest
 import torch
 
 from car1_data.errors import Car1InputError
-from car1_data.prepare import PrepareOptions, prepare
 from car1_model.metrics import VehicleIoU, distance_band_masks, trivial_iou
 from car1_model.train import TrainConfig, lr_factor, train
-from tests.conftest import REAL_VERSION
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def cache(real_dataroot, tmp_path_factory) -> Path:
-    """train.zarr and val.zarr: 6 real samples each (two different scenes' splits)."""
-    out = tmp_path_factory.mktemp("cache")
-    for split in ("mini_val", "val"):
-        prepare(PrepareOptions(dataroot=str(real_dataroot), version=REAL_VERSION, split=split, out=str(out),
-                               radar_sweeps=1, limit=6, workers=1, progress=False))
-    os.rename(out / "mini_val.zarr", out / "train.zarr")
-    return out
+def cache(train_cache) -> Path:
+    return train_cache
 
 
 def _config(cache: Path, out: Path, **kw) -> TrainConfig:
