@@ -21,8 +21,11 @@ class ImageBackboneConfig:
 
     name: str = "efficientvit_l2"
     out_indices: tuple[int, ...] = (1, 2, 3)
-    # "none" (random init), "timm" (timm's pretrained download; needs network) or a path to a
-    # local checkpoint file of the plain timm model.
+    # timm pretrained tag that image weights "auto" resolve to (car1_model.image_weights);
+    # "" means auto gives random init. Full: CaR1's ImageNet start.
+    pretrained: str = "efficientvit_l2.r384_in1k"
+    # What the backbone is built with: "none" (random init) or a local weight file (a state dict
+    # of the plain timm model, torch or .safetensors), e.g. resolve_image_weights(...).path.
     weights: str = "none"
     fpn_channels: int = 256
 
@@ -150,7 +153,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     # Same blocks, small sizes: EfficientViT-B0 (the smallest member of the same timm family)
     # instead of L2, narrow channels everywhere, one deformable layer.
     "tiny": {
-        "image": {"name": "efficientvit_b0", "fpn_channels": 32},
+        # No pretrained tiny backbone in the paper: auto image weights are random init.
+        "image": {"name": "efficientvit_b0", "pretrained": "", "fpn_channels": 32},
         "deformable": {"layers": 1, "heads": 2, "points": 2, "ffn_channels": 64},
         "view": {"z_bins": 4, "lift_channels": 8, "out_channels": 16},
         "ptv3": {

@@ -12,6 +12,7 @@ from car1_data.device_images import imagenet_normalise
 from car1_data.errors import Car1InputError
 
 from .config import ImageBackboneConfig
+from .image_weights import load_backbone_weights
 
 EXPECTED_STRIDES = (8, 16, 32)
 
@@ -25,31 +26,31 @@ def normalise_images(images: torch.Tensor) -> torch.Tensor:
 
 
 def create_backbone(cfg: ImageBackboneConfig) -> nn.Module:
-    """timm ``features_only`` model with ``cfg.weights``: "none", "timm" or a checkpoint path.
+    """timm ``features_only`` model with ``cfg.weights``: "none" (random init) or a local weight file.
 
-    A local checkpoint is a state dict of the plain timm model (as ``timm.create_model(name)``
-    saves it, classifier included or not); timm maps it onto the feature model.
+    The file is a state dict of the plain timm model (as ``timm.create_model(name)`` has it,
+    classifier included or not), a torch file or ``.safetensors`` (as the Hugging Face hub stores
+    timm's weights); every backbone tensor must come from it. timm's pretrained weights are
+    resolved to such a file first by :func:`car1_model.image_weights.resolve_image_weights`.
     """
-    kwargs = dict(features_only=True, out_indices=tuple(cfg.out_indices))
     weights = cfg.weights
-    if weights in ("none", "", None):
-        model = timm.create_model(cfg.name, pretrained=False, **kwargs)
-    elif weights == "timm":
-        try:
-            model = timm.create_model(cfg.name, pretrained=True, **kwargs)
-        except Exception as err:  # huggingface_hub raises several types for "no network"
-            raise Car1InputError(
-                f"could not download timm's pretrained weights for {cfg.name!r} ({type(err).__name__}); "
-                "this machine looks offline. Use image weights 'none' or a local checkpoint file."
-            ) from err
-    else:
+    if weights in ("auto", "timm") or (isinstance(weights, str) and weights.startswith("timm:")):
+        raise Car1InputError(
+            f"create_backbone takes image weights 'none' or a local weight file, not {weights!r}: resolve timm's "
+            "pretrained weights first with car1_model.image_weights.resolve_image_weights (Hugging Face cache, "
+            "download when online, a clear message offline) and pass its path"
+        )
+    path = None
+    if weights not in ("none", "", None):
         path = Path(weights)
         if not path.is_file():
-            raise Car1InputError(f"image backbone checkpoint {str(path)!r} not found (or use 'none' / 'timm')")
-        model = timm.create_model(cfg.name, pretrained=True, pretrained_cfg_overlay=dict(file=str(path)), **kwargs)
+            raise Car1InputError(f"image backbone weight file {str(path)!r} not found (or use 'none')")
+    model = timm.create_model(cfg.name, pretrained=False, features_only=True, out_indices=tuple(cfg.out_indices))
     strides = tuple(model.feature_info.reduction())
     if strides != EXPECTED_STRIDES:
         raise ValueError(f"{cfg.name} out_indices {cfg.out_indices} give strides {strides}, need {EXPECTED_STRIDES}")
+    if path is not None:
+        load_backbone_weights(model, path, cfg.name)
     return model
 
 

@@ -13,13 +13,11 @@ import contextlib
 import json
 import math
 import os
-import random
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
@@ -35,8 +33,12 @@ from car1_data.store import open_store
 
 from .car1 import CaR1, count_parameters
 from .config import config_from_dict, config_to_dict, preset
+from .distributed import agree_any, init_distributed, seed_stochastic_layers
+from .image_weights import resolve_image_weights
 from .losses import car1_loss
 from .metrics import VehicleIoU
+from .run_folder import (CHECKPOINT_FORMAT, MetricsLog, check_finite_state, checkpoint_to_resume, run_identity,
+                         save_atomically)
 
 
 @dataclass
@@ -45,7 +47,7 @@ class TrainConfig:
     out: str
     preset: str = "full"
     mode: str = "fusion"  # fusion | camera | radar
-    image_weights: str = "none"  # none | a local checkpoint file | timm (download, online only)
+    image_weights: str = "auto"  # auto (the preset's timm ImageNet weights; tiny: random) | none | timm[:tag] | a file
     epochs: int = 40
     batch_size: int = 2  # per process
     effective_batch: int = 32  # batch_size * processes * accumulation
@@ -58,7 +60,10 @@ class TrainConfig:
     train_split: str = "train"
     val_split: str = "val"
     radar_filter: str = "devkit"
-    resume: bool = False
+    resume: str = "auto"  # auto (continue the run in `out` if there is one) | never | require
+    checkpoint_every: float = 30.0  # minutes between last.pt saves inside an epoch (0: every step)
+    max_bad_steps: int = 20  # stop after this many consecutive skipped (non-finite) optimiser steps
+    collective_timeout: float = 30.0  # minutes a collective may wait for a peer before failing
     max_steps: int | None = None  # stop after this many optimiser steps (smoke runs, benchmarks)
     limit_train: int | None = None  # use only the first N training samples
     limit_val: int | None = None
@@ -124,21 +129,6 @@ def check_store_grids(path: Path) -> None:
         expect = grid.describe()
         if not stored or any(stored.get(k) != expect[k] for k in ("size", "resolution", "x0", "y0")):
             raise Car1InputError(f"{path}: prepared with BEV grid {stored} for '{grid.name}', car1 uses {expect}; prepare it again")
-
-
-def rng_state() -> dict[str, Any]:
-    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def set_rng_state(state: dict[str, Any]) -> None:
-    random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
-    torch.set_rng_state(state["torch"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
 
 
 def resolve_image_warp(image_warp: str, device_type: str) -> bool:
@@ -209,56 +199,96 @@ def validate(model: torch.nn.Module, loader, device: torch.device, amp_dtype, di
     return metric.results()
 
 
+# --------------------------------------------------------------------------- fault tolerance
+
+
+class NonFiniteTrainingError(RuntimeError):
+    """Too many optimiser steps in a row had a non-finite loss or gradient."""
+
+
+def check_train_options(cfg: TrainConfig) -> None:
+    """Refuse option values that cannot work, before anything is written."""
+    if cfg.loader not in WORKER_TYPES:
+        raise Car1InputError(f"--loader {cfg.loader}: choose one of {', '.join(WORKER_TYPES)}")
+    if cfg.resume not in ("auto", "never", "require"):
+        raise Car1InputError(f"--resume {cfg.resume}: choose one of auto, never, require")
+    if cfg.checkpoint_every < 0:
+        raise Car1InputError(f"--checkpoint-every {cfg.checkpoint_every}: minutes, 0 (every step) or more")
+    if cfg.max_bad_steps < 1:
+        raise Car1InputError(f"--max-bad-steps {cfg.max_bad_steps}: must be at least 1")
+    if cfg.batch_size < 1 or cfg.effective_batch < 1:
+        raise Car1InputError(f"--batch-size {cfg.batch_size} / --effective-batch {cfg.effective_batch}: must be at least 1")
+
+
+def snapshot_buffers(model: torch.nn.Module) -> list[torch.Tensor]:
+    """The model's buffers (BatchNorm running statistics) before a step's forward passes: a
+    skipped step puts them back, so a non-finite batch leaves no trace in them either."""
+    return [b.detach().clone() for b in model.buffers()]
+
+
+@torch.no_grad()
+def restore_buffers(model: torch.nn.Module, snapshot: list[torch.Tensor]) -> None:
+    for buffer, saved in zip(model.buffers(), snapshot):
+        buffer.copy_(saved)
+
+
+def accumulation_steps(effective_batch: int, batch_size: int, world: int) -> int:
+    """Micro-batches per optimiser step; the effective batch must be reached exactly, so that
+    a run resumed on another number of processes makes the same optimiser steps."""
+    per_step = batch_size * world
+    if effective_batch % per_step:
+        raise Car1InputError(f"--effective-batch {effective_batch} is not a multiple of --batch-size {batch_size} x "
+                             f"{world} process(es) = {per_step}; choose a batch size and process count that divide it")
+    return effective_batch // per_step
+
+
+def resumed_micro_position(checkpoint: dict[str, Any], batch_size: int, world: int) -> int:
+    """The micro-batch of its epoch a resumed rank starts at. Checkpoints record the global
+    sample position: with any batch x processes that divides the effective batch, the shuffled
+    order is the same and each optimiser step covers the same samples."""
+    samples = checkpoint["samples_done"]
+    if samples % (batch_size * world):
+        raise Car1InputError(f"resume: the checkpoint is {samples} samples into epoch {checkpoint['epoch']}, not a multiple "
+                             f"of --batch-size {batch_size} x {world} process(es)")
+    return samples // (batch_size * world)
+
+
 # --------------------------------------------------------------------------- training
 
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
     # ---- processes and devices
-    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
-    if cfg.device == "auto":
-        device_type = "cuda" if torch.cuda.is_available() else "cpu"
-    else:
-        device_type = cfg.device
-    if distributed:
-        dist.init_process_group(backend="nccl" if device_type == "cuda" else "gloo")
-        rank, world = dist.get_rank(), dist.get_world_size()
-        local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    else:
-        rank, world, local_rank = 0, 1, 0
-    device = torch.device(device_type, local_rank) if device_type == "cuda" else torch.device(device_type)
-    if device_type == "cuda":
-        torch.cuda.set_device(device)
-    master = rank == 0
+    device_type = ("cuda" if torch.cuda.is_available() else "cpu") if cfg.device == "auto" else cfg.device
+    check_train_options(cfg)
     warp_on_device = resolve_image_warp(cfg.image_warp, device_type)
-    if cfg.loader not in WORKER_TYPES:
-        raise Car1InputError(f"--loader {cfg.loader}: choose one of {', '.join(WORKER_TYPES)}")
     amp_dtype = torch.bfloat16 if (cfg.amp == "bf16" or (cfg.amp == "auto" and device_type == "cuda")) else None
 
-    # ---- the run folder and its state
+    # ---- the run folder: continue the run in it, or start one (refusals before any writing)
     out = Path(cfg.out)
     cache = Path(cfg.cache)
     train_path, val_path = cache / f"{cfg.train_split}.zarr", cache / f"{cfg.val_split}.zarr"
     for path in (train_path, val_path):
         check_store_grids(path)
-    last_path = out / "last.pt"
-    checkpoint = None
-    if cfg.resume:
-        if not last_path.is_file():
-            raise Car1InputError(f"--resume: no checkpoint {last_path}; start without --resume")
-        checkpoint = torch.load(last_path, map_location="cpu", weights_only=False)
-        if checkpoint["train_config"]["preset"] != cfg.preset or checkpoint["train_config"]["mode"] != cfg.mode:
-            raise Car1InputError(
-                f"--resume: {last_path} is a {checkpoint['train_config']['preset']}/{checkpoint['train_config']['mode']} run, "
-                f"not {cfg.preset}/{cfg.mode}")
-    elif master and last_path.exists():
-        raise Car1InputError(f"--out {out}: holds a run already (last.pt); pass --resume to continue it or choose another folder")
+    identity = run_identity(cfg, train_path)
+    checkpoint = checkpoint_to_resume(out, cfg.resume, identity)
+    if checkpoint is None:
+        image_weights = resolve_image_weights(cfg.image_weights, preset(cfg.preset).image).describe()
+        model_cfg = preset(cfg.preset, mode=cfg.mode, image={"weights": image_weights["path"] or "none"})
+    else:  # the image weights are in the checkpoint
+        image_weights = checkpoint["image_weights"]
+        model_cfg = config_from_dict({**checkpoint["config"], "image": {**checkpoint["config"]["image"], "weights": "none"}})
+
+    rank, world, local_rank = init_distributed(device_type, cfg.collective_timeout)
+    distributed = world > 1
+    master = rank == 0
+    device = torch.device(device_type, local_rank) if device_type == "cuda" else torch.device(device_type)
+    if device_type == "cuda":
+        torch.cuda.set_device(device)
+    accumulation = accumulation_steps(cfg.effective_batch, cfg.batch_size, world)
+    micro_done = 0 if checkpoint is None else resumed_micro_position(checkpoint, cfg.batch_size, world)
     if master:
         out.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
-
-    torch.manual_seed(cfg.seed)
-    random.seed(cfg.seed)
-    np.random.seed(cfg.seed)
+        (out / "config.json").write_text(json.dumps({**asdict(cfg), "image_weights_used": image_weights}, indent=2))
 
     # ---- data: each rank its share of the training set, re-shuffled each epoch
     common = dict(workers=cfg.workers, seed=cfg.seed, radar_filter=cfg.radar_filter, input_scale=cfg.input_scale,
@@ -268,12 +298,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     val_loader = build_loader(val_path, augment=False, batch_size=1, shuffle=False, drop_last=False,
                               limit=cfg.limit_val, **common)
     per_step = cfg.batch_size * world
-    accumulation = max(1, round(cfg.effective_batch / per_step))
     batches_per_epoch = len(train_loader)
     if batches_per_epoch < accumulation:
         raise Car1InputError(f"{train_path}: {batches_per_epoch * per_step} training samples per epoch, fewer than one "
                              f"effective batch of {accumulation * per_step}; lower --effective-batch")
-    steps_per_epoch = batches_per_epoch // accumulation
+    steps_per_epoch = batches_per_epoch // accumulation  # = samples // effective batch, for any split of it
     total_steps = steps_per_epoch * cfg.epochs
     # the schedule spans all epochs; --max-steps only stops early (so a resumed run is the same run)
     stop_at = total_steps if cfg.max_steps is None else min(total_steps, cfg.max_steps)
@@ -281,46 +310,51 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     warmup_steps = max(1, round(cfg.warmup_epochs * steps_per_epoch))
 
     # ---- model, optimiser, schedule
-    model_cfg = preset(cfg.preset, mode=cfg.mode, image={"weights": cfg.image_weights})
-    if checkpoint is not None:
-        model_cfg = config_from_dict({**checkpoint["config"], "image": {**checkpoint["config"]["image"], "weights": "none"}})
+    torch.manual_seed(cfg.seed)  # the initial weights (every rank the same; DDP also broadcasts rank 0's)
     model = CaR1(model_cfg).to(device)
     if distributed and device_type == "cuda":
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, total_steps, warmup_steps))
-    step, epoch, micro_done, best_iou = 0, 0, 0, -1.0
+    step, epoch, best_iou, skipped, bad_in_a_row = 0, 0, -1.0, 0, 0
     first_step_tokens: list[str] = []  # what this rank trained on in its first step (tests: ranks differ)
     if checkpoint is not None:
         model.load_state_dict(checkpoint["model"])
         optimizer.load_state_dict(checkpoint["optimizer"])
         scheduler.load_state_dict(checkpoint["scheduler"])
-        step, epoch, micro_done, best_iou = checkpoint["step"], checkpoint["epoch"], checkpoint["micro_done"], checkpoint["best_iou"]
-        set_rng_state(checkpoint["rng"][rank] if rank < len(checkpoint["rng"]) else checkpoint["rng"][0])
+        step, epoch, best_iou = checkpoint["step"], checkpoint["epoch"], checkpoint["best_iou"]
+        skipped, bad_in_a_row = checkpoint["skipped_steps"], checkpoint["bad_steps_in_a_row"]
     net = DistributedDataParallel(model, device_ids=[local_rank] if device_type == "cuda" else None) if distributed else model
     if master:
-        print(f"car1 train: {cfg.preset}/{cfg.mode}, {count_parameters(model) / 1e6:.2f} M parameters, {world} process(es) on "
-              f"{device_type}, batch {cfg.batch_size} x {world} x {accumulation} accumulation = {per_step * accumulation}, "
-              f"{steps_per_epoch} steps/epoch, {total_steps} steps" + (f" (stopping at {stop_at})" if stop_at < total_steps else ""))
+        print(f"car1 train: {cfg.preset}/{cfg.mode}, {count_parameters(model) / 1e6:.2f} M parameters, image weights "
+              f"{image_weights['name']}, {world} process(es) on {device_type}, batch {cfg.batch_size} x {world} x "
+              f"{accumulation} accumulation = {per_step * accumulation}, {steps_per_epoch} steps/epoch, {total_steps} steps"
+              + (f" (stopping at {stop_at})" if stop_at < total_steps else ""))
+        if checkpoint is not None:
+            print(f"resuming {out / 'last.pt'}: step {step}, epoch {epoch}, {checkpoint['samples_done']} samples into the epoch")
+
+    log = MetricsLog(out, keep_rows=checkpoint["metrics_rows"] if checkpoint else 0,
+                     purge_step=step + 1 if checkpoint else None) if master else None
+    if log and checkpoint is not None:
+        log.write({"kind": "resume", "step": step, "epoch": epoch, "samples_done": checkpoint["samples_done"],
+                   "processes": world, "restart": int(os.environ.get("TORCHELASTIC_RESTART_COUNT", "0"))})
 
     def save(name: str) -> None:
-        states = [None] * world
-        if distributed:
-            dist.all_gather_object(states, rng_state())
-        else:
-            states = [rng_state()]
-        if master:
-            payload = {"model": model.state_dict(), "config": config_to_dict(model.cfg), "train_config": asdict(cfg),
-                       "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "step": step,
-                       "epoch": epoch, "micro_done": micro_done, "best_iou": best_iou, "rng": states,
-                       "grids": {g.name: g.describe() for g in (GRID_200, GRID_256)}}
-            tmp = out / f".{name}.tmp"
-            torch.save(payload, tmp)
-            os.replace(tmp, out / name)  # a checkpoint on disk is always whole
+        """Everything exact resume needs; the global RNG is not among it (see seed_stochastic_layers)."""
+        if not master:
+            return
+        check_finite_state(model)
+        payload = {"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "config": config_to_dict(model.cfg),
+                   "train_config": asdict(cfg), "run_identity": identity, "image_weights": image_weights,
+                   "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "step": step,
+                   "epoch": epoch, "samples_done": micro_done * per_step, "best_iou": best_iou,
+                   "skipped_steps": skipped, "bad_steps_in_a_row": bad_in_a_row, "metrics_rows": log.rows,
+                   "grids": {g.name: g.describe() for g in (GRID_200, GRID_256)}}
+        save_atomically(payload, out / name)
 
-    log = open(out / "metrics.jsonl", "a") if master else None
     bar = tqdm(total=stop_at, initial=step, desc="train", unit="step", disable=not (master and cfg.progress),
                dynamic_ncols=True)
+    last_save = time.monotonic()
 
     # ---- the loop
     model.train()
@@ -329,9 +363,13 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         if micro_done:  # resuming mid-epoch: skip what was trained on, without loading it
             train_loader.sampler.skip_first(micro_done * cfg.batch_size)
         waited, samples, parts = 0.0, 0, {}
+        finite = torch.ones((), dtype=torch.bool, device=device)
         t_last = t_step = time.perf_counter()
         for micro, batch in enumerate(train_loader, start=micro_done):
             waited += time.perf_counter() - t_last
+            seed_stochastic_layers(cfg.seed, rank, epoch, micro)
+            if micro % accumulation == 0:
+                buffers = snapshot_buffers(model)
             batch = to_device(batch, device, train_loader.dataset.image_aug.final_size)
             boundary = (micro + 1) % accumulation == 0
             sync = contextlib.nullcontext() if (boundary or not distributed) else net.no_sync()
@@ -339,32 +377,56 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 with torch.autocast(device_type, dtype=amp_dtype, enabled=amp_dtype is not None):
                     outputs = net(batch)
                 losses = car1_loss(outputs, batch, model_cfg.loss)
-                (losses["total"] / accumulation).backward()
-            for name, value in losses.items():
-                parts[name] = parts.get(name, 0.0) + value.item() / accumulation
+                (losses["total"] / accumulation).backward()  # always: a rank that skipped it would hang DDP
+            finite &= torch.isfinite(losses["total"].detach())
+            for name, value in losses.items():  # tensors: no host sync until the step's end
+                parts[name] = parts.get(name, 0.0) + value.detach().float() / accumulation
             samples += len(batch["token"]) * world
             if epoch == 0 and micro < accumulation and checkpoint is None:
                 first_step_tokens.extend(batch["token"])
             micro_done = micro + 1
             if boundary:
                 grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                lr = scheduler.get_last_lr()[0]  # the rate this step uses
-                optimizer.step()
-                optimizer.zero_grad(set_to_none=True)
-                scheduler.step()
-                step += 1
+                epoch_ends = micro_done == micro_per_epoch
+                due = master and (time.monotonic() - last_save >= 60 * cfg.checkpoint_every)
+                # the step's one host sync: every rank learns whether any rank saw a non-finite value
+                bad, save_now = agree_any([~(finite & torch.isfinite(grad_norm)), due], device, distributed)
+                values = dict(zip(parts, torch.stack(list(parts.values())).tolist())) if master else {}
                 now = time.perf_counter()
-                if master:
-                    row = {"kind": "train", "step": step, "epoch": epoch, "lr": lr, **parts,
-                           "grad_norm": grad_norm.item(), "samples_per_s": samples / max(now - t_step, 1e-9),
-                           "data_wait_s": waited, "step_s": now - t_step}
-                    if device_type == "cuda":
-                        row["peak_memory_gib"] = torch.cuda.max_memory_allocated(device) / 2**30
-                    log.write(json.dumps(row) + "\n")
-                    log.flush()
-                    bar.set_postfix(loss=f"{parts['total']:.3f}", lr=f"{lr:.2e}")
-                    bar.update(1)
+                if bad:  # no optimiser or scheduler update: the weights stay the last good ones
+                    optimizer.zero_grad(set_to_none=True)
+                    restore_buffers(model, buffers)
+                    skipped, bad_in_a_row = skipped + 1, bad_in_a_row + 1
+                    if master:
+                        log.write({"kind": "skipped", "step": step, "epoch": epoch, "micro": micro, **values,
+                                   "grad_norm": float(grad_norm), "skipped_steps": skipped, "in_a_row": bad_in_a_row})
+                        tqdm.write(f"step {step + 1}: non-finite loss or gradient, step skipped ({bad_in_a_row} in a row, "
+                                   f"{skipped} in all)")
+                    if bad_in_a_row >= cfg.max_bad_steps:
+                        raise NonFiniteTrainingError(
+                            f"{bad_in_a_row} optimiser steps in a row had a non-finite loss or gradient (epoch {epoch}, "
+                            f"after step {step}); {out / 'last.pt'} holds the last good state. Check the data "
+                            "(car1 inspect --verify), lower --lr or use --amp off, then run the same command again")
+                else:
+                    lr = scheduler.get_last_lr()[0]  # the rate this step uses
+                    optimizer.step()
+                    optimizer.zero_grad(set_to_none=True)
+                    scheduler.step()
+                    step, bad_in_a_row = step + 1, 0
+                    if master:
+                        row = {"kind": "train", "step": step, "epoch": epoch, "lr": lr, **values,
+                               "grad_norm": float(grad_norm), "samples_per_s": samples / max(now - t_step, 1e-9),
+                               "data_wait_s": waited, "step_s": now - t_step}
+                        if device_type == "cuda":
+                            row["peak_memory_gib"] = torch.cuda.max_memory_allocated(device) / 2**30
+                        log.write(row)
+                        bar.set_postfix(loss=f"{values['total']:.3f}", lr=f"{lr:.2e}")
+                        bar.update(1)
+                if save_now and not epoch_ends and step < stop_at:  # epoch ends and the final step save below
+                    save("last.pt")
+                    last_save = time.monotonic()
                 waited, samples, parts, t_step = 0.0, 0, {}, now
+                finite = torch.ones((), dtype=torch.bool, device=device)
             t_last = time.perf_counter()
             if micro_done == micro_per_epoch or (boundary and step >= stop_at):
                 break
@@ -373,13 +435,13 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         # ---- validation and checkpoints at each epoch end (and at the final step)
         results = validate(net, val_loader, device, amp_dtype, distributed)
         if master:
-            log.write(json.dumps({"kind": "val", "step": step, "epoch": epoch, **results}) + "\n")
-            log.flush()
+            log.write({"kind": "val", "step": step, "epoch": epoch, **results})
             tqdm.write(f"epoch {epoch}: val vehicle IoU {results.get('vehicle', float('nan')):.2f}")
         improved = results.get("vehicle", -1.0) > best_iou
         if improved:
             best_iou = results["vehicle"]
         save("last.pt")
+        last_save = time.monotonic()
         if improved:
             save("best.pt")
         if master:
@@ -391,4 +453,4 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         dist.barrier()
         dist.destroy_process_group()
     return {"step": step, "epoch": epoch, "best_iou": best_iou, "out": str(out), "rank": rank,
-            "first_step_tokens": first_step_tokens}
+            "skipped_steps": skipped, "first_step_tokens": first_step_tokens}

@@ -1,6 +1,7 @@
 """``car1 train`` and ``car1 eval``."""
 from __future__ import annotations
 
+import hashlib
 import os
 import subprocess
 import sys
@@ -19,7 +20,7 @@ def train_command(
     out: Path = typer.Option(..., "--out", help="Run folder: checkpoints, metrics.jsonl, curves.png."),
     preset: str = typer.Option("full", "--preset", help="Model preset: full (the paper's sizes) or tiny."),
     mode: str = typer.Option("fusion", "--mode", help="fusion, camera or radar."),
-    image_weights: str = typer.Option("none", "--image-weights", help="Image backbone weights: none, a local checkpoint file, or timm (download; online only)."),
+    image_weights: str = typer.Option("auto", "--image-weights", help="Image backbone weights: auto (full: timm's ImageNet efficientvit_l2.r384_in1k from the Hugging Face cache, downloaded when online; tiny: random init, as no pretrained tiny backbone exists), none (random init), timm or timm:TAG (timm's pretrained weights), or a local weight file."),
     epochs: int = typer.Option(40, "--epochs", help="Epochs."),
     batch_size: int = typer.Option(2, "--batch-size", help="Samples per process per micro-batch."),
     effective_batch: int = typer.Option(32, "--effective-batch", help="batch-size x processes x gradient accumulation."),
@@ -32,7 +33,9 @@ def train_command(
     train_split: str = typer.Option("train", "--train-split", help="Store name of the training split."),
     val_split: str = typer.Option("val", "--val-split", help="Store name of the validation split."),
     radar_filter: str = typer.Option("devkit", "--radar-filter", help="devkit (the devkit's default keep-lists, as CaR1) or none."),
-    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
+    resume: str = typer.Option("auto", "--resume", help="auto: continue the run in --out exactly where its last.pt stopped when it is this run (same settings), else start one; never: refuse a folder with a run; require: refuse a folder without one."),
+    checkpoint_every: float = typer.Option(30.0, "--checkpoint-every", help="Minutes between last.pt saves inside an epoch (also saved at each epoch end); 0: after every optimiser step."),
+    max_bad_steps: int = typer.Option(20, "--max-bad-steps", help="Optimiser steps with a non-finite loss or gradient are skipped; stop after this many in a row."),
     max_steps: int = typer.Option(None, "--max-steps", help="Stop after this many optimiser steps."),
     limit_train: int = typer.Option(None, "--limit-train", help="Use only the first N training samples."),
     limit_val: int = typer.Option(None, "--limit-val", help="Use only the first N validation samples."),
@@ -41,30 +44,70 @@ def train_command(
     image_warp: str = typer.Option("auto", "--image-warp", help="Where images are resized/cropped/rotated: auto (the GPU on CUDA, else the loader), cpu or device."),
     amp: str = typer.Option("auto", "--amp", help="auto (bf16 on CUDA), bf16 or off."),
     device: str = typer.Option("auto", "--device", help="auto, cuda or cpu."),
+    collective_timeout: float = typer.Option(30.0, "--collective-timeout", help="Minutes a rank waits in a collective for a peer before failing."),
     nproc_per_node: int = typer.Option(1, "--nproc-per-node", help="Processes (GPUs) on this node: >1 launches torchrun itself."),
+    max_restarts: int = typer.Option(0, "--max-restarts", help="torchrun restarts of all ranks after a worker failure; each restart resumes from last.pt."),
+    nnodes: int = typer.Option(1, "--nnodes", help="Nodes; run the same command on each (with --rdzv-endpoint)."),
+    rdzv_endpoint: str = typer.Option(None, "--rdzv-endpoint", help="HOST:PORT of the c10d rendezvous for several nodes (any node's address)."),
+    rdzv_id: str = typer.Option(None, "--rdzv-id", help="Rendezvous id shared by the nodes of one job (default: from --out)."),
 ) -> None:
-    """Train CaR1 (DDP under torchrun; bf16 and SyncBatchNorm on CUDA)."""
-    if nproc_per_node > 1 and "LOCAL_RANK" not in os.environ:
-        args = _without_option(sys.argv[1:], "--nproc-per-node")  # "train ..." minus the launcher option
-        command = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc_per_node}",
-                   "-m", "cli", *args]
-        raise typer.Exit(subprocess.call(command))
-    from car1_model.train import TrainConfig, train
+    """Train CaR1 (DDP under torchrun; bf16 and SyncBatchNorm on CUDA). A crashed or pre-empted
+    run continues from its last checkpoint when the same command runs again."""
+    from cli.common import fail
 
     for name, value, allowed in (("--mode", mode, ("fusion", "camera", "radar")), ("--preset", preset, ("full", "tiny")),
-                                 ("--amp", amp, ("auto", "bf16", "off")), ("--image-warp", image_warp, ("auto", "cpu", "device")), ("--loader", loader, ("process", "thread")), ("--radar-filter", radar_filter, ("devkit", "none"))):
+                                 ("--amp", amp, ("auto", "bf16", "off")), ("--resume", resume, ("auto", "never", "require")),
+                                 ("--image-warp", image_warp, ("auto", "cpu", "device")), ("--loader", loader, ("process", "thread")),
+                                 ("--radar-filter", radar_filter, ("devkit", "none"))):
         if value not in allowed:
-            from cli.common import fail
-
             raise fail(f"{name} {value}: choose one of {', '.join(allowed)}")
-    result = train(TrainConfig(
+    launcher = torchrun_command(sys.argv[1:], nproc_per_node, max_restarts, nnodes, rdzv_endpoint, rdzv_id, out)
+    if launcher is not None and "LOCAL_RANK" not in os.environ:
+        raise typer.Exit(subprocess.call(launcher))
+    from car1_model.train import NonFiniteTrainingError, TrainConfig, train
+
+    config = TrainConfig(
         cache=str(cache), out=str(out), preset=preset, mode=mode, image_weights=image_weights, epochs=epochs,
         batch_size=batch_size, effective_batch=effective_batch, lr=lr, weight_decay=weight_decay,
         warmup_epochs=warmup_epochs, grad_clip=grad_clip, workers=workers, seed=seed, train_split=train_split,
         val_split=val_split, radar_filter=radar_filter, resume=resume, max_steps=max_steps, limit_train=limit_train,
-        limit_val=limit_val, input_scale=input_scale, image_warp=image_warp, loader=loader, amp=amp, device=device))
+        limit_val=limit_val, input_scale=input_scale, image_warp=image_warp, loader=loader, amp=amp, device=device,
+        checkpoint_every=checkpoint_every, max_bad_steps=max_bad_steps, collective_timeout=collective_timeout)
+    try:
+        result = train(config)
+    except NonFiniteTrainingError as err:
+        print(f"car1: error: {err}", file=sys.stderr)
+        raise typer.Exit(code=1) from None
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"done: {result['step']} steps, best val vehicle IoU {result['best_iou']:.2f}, run folder {result['out']}")
+
+
+LAUNCHER_OPTIONS = ("--nproc-per-node", "--max-restarts", "--nnodes", "--rdzv-endpoint", "--rdzv-id")
+
+
+def torchrun_command(args: list[str], nproc_per_node: int, max_restarts: int, nnodes: int, rdzv_endpoint: str | None,
+                     rdzv_id: str | None, out: Path) -> list[str] | None:
+    """The torchrun command that runs ``car1 train`` (``args`` less the launcher options) on
+    this node, or None when one plain process will do. One node: --standalone; several: a
+    c10d rendezvous at ``rdzv_endpoint``, which assigns the ranks."""
+    from cli.common import fail
+
+    if nproc_per_node < 1 or nnodes < 1 or max_restarts < 0:
+        raise fail("--nproc-per-node and --nnodes must be at least 1, --max-restarts at least 0")
+    if nproc_per_node == 1 and nnodes == 1 and max_restarts == 0:
+        return None
+    for name in LAUNCHER_OPTIONS:
+        args = _without_option(args, name)
+    command = [sys.executable, "-m", "torch.distributed.run", f"--nproc-per-node={nproc_per_node}",
+               f"--max-restarts={max_restarts}"]
+    if nnodes == 1 and rdzv_endpoint is None:
+        command.append("--standalone")
+    else:
+        if rdzv_endpoint is None:
+            raise fail(f"--nnodes {nnodes}: several nodes need --rdzv-endpoint HOST:PORT (the same on every node)")
+        job = rdzv_id or "car1-" + hashlib.sha256(str(out.resolve()).encode()).hexdigest()[:12]
+        command += [f"--nnodes={nnodes}", "--rdzv-backend=c10d", f"--rdzv-endpoint={rdzv_endpoint}", f"--rdzv-id={job}"]
+    return [*command, "-m", "cli", *args]
 
 
 def _without_option(args: list[str], name: str) -> list[str]:

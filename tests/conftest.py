@@ -23,6 +23,18 @@ def real_nusc(real_dataroot):
     return NuScenes(version=REAL_VERSION, dataroot=str(real_dataroot), verbose=False)
 
 
+@pytest.fixture
+def one_thread():
+    """One torch thread: CPU training is bit-reproducible here only then (with 2 threads two
+    identical runs differ), so every exactness test of training pins it."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="session")
 def train_cache(real_dataroot, tmp_path_factory) -> Path:
     """A cache for training tests: train.zarr and val.zarr, 6 real samples each (the

@@ -42,14 +42,18 @@ def test_lr_schedule_one_cycle():
     assert factors[-1] < 1e-3 and lr_factor(100, 100, 10) == 0.0
 
 
-def test_resume_continues_exactly(cache, tmp_path):
+def test_resume_continues_exactly(cache, tmp_path, one_thread):
     straight = train(_config(cache, tmp_path / "straight", epochs=2))
     assert straight["step"] == 4
     first = train(_config(cache, tmp_path / "resumed", epochs=2, max_steps=1))  # stops mid-epoch
     assert first["step"] == 1
     with pytest.raises(Car1InputError, match="holds a run already"):
-        train(_config(cache, tmp_path / "resumed", epochs=2))
-    second = train(_config(cache, tmp_path / "resumed", epochs=2, resume=True))
+        train(_config(cache, tmp_path / "resumed", epochs=2, resume="never"))
+    with pytest.raises(Car1InputError, match=r"holds a run already with other settings \(epochs 2 there, 3 here\)"):
+        train(_config(cache, tmp_path / "resumed", epochs=3))
+    with pytest.raises(Car1InputError, match="--resume require: no checkpoint"):
+        train(_config(cache, tmp_path / "new", resume="require"))
+    second = train(_config(cache, tmp_path / "resumed", epochs=2))  # --resume auto, the default
     assert second["step"] == 4
     a, b = _params(tmp_path / "straight" / "last.pt"), _params(tmp_path / "resumed" / "last.pt")
     for name in a:
@@ -63,8 +67,8 @@ def test_resume_continues_exactly(cache, tmp_path):
     resumed_rows = [json.loads(line) for line in (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()]
     assert [r["lr"] for r in resumed_rows if r["kind"] == "train"] == [r["lr"] for r in train_rows]
     assert (tmp_path / "straight" / "curves.png").stat().st_size > 1000 and (tmp_path / "straight" / "best.pt").exists()
-    with pytest.raises(Car1InputError, match="tiny/radar"):
-        train(_config(cache, tmp_path / "resumed", epochs=2, resume=True, mode="radar"))
+    with pytest.raises(Car1InputError, match="mode 'camera' there, 'radar' here"):
+        train(_config(cache, tmp_path / "resumed", epochs=2, mode="radar"))
 
 
 def test_device_image_warp_trains_like_the_loader_warp(cache, tmp_path):

@@ -1,0 +1,141 @@
+"""The run folder of ``car1 train``: which settings make a run the same run, the decision to
+resume it, atomic checkpoints, and its logs (metrics.jsonl, optional TensorBoard events).
+
+A run folder holds ``config.json``, ``last.pt`` (saved every ``--checkpoint-every`` minutes and
+at each epoch end), ``best.pt`` (best val IoU), ``metrics.jsonl`` (one row per optimiser step,
+validation, skipped step and resume), ``curves.png`` and, with tensorboard installed,
+``tensorboard/``. Only rank 0 writes.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from car1_data.errors import Car1InputError
+from car1_data.store import read_car1_attrs
+
+# TrainConfig fields that define the run: the model, the data, the global sample order and the
+# schedule. A resume must agree on all of them. The others (workers, loader, device, image warp,
+# progress, --max-steps, --limit-val, checkpoint interval) may change between restarts, and so may
+# the number of processes and the per-process batch, as long as the effective batch is the same.
+RUN_SETTINGS: tuple[str, ...] = (
+    "preset", "mode", "image_weights", "train_split", "limit_train", "radar_filter", "input_scale", "seed",
+    "epochs", "effective_batch", "lr", "weight_decay", "warmup_epochs", "grad_clip", "amp",
+)
+CHECKPOINT_FORMAT = 2  # 2: sample position, run identity, metrics row count, skipped-step counters
+
+
+def store_fingerprint(path: Path) -> str:
+    """A store's identity independent of where it lies: the hash of its car1 attributes
+    (options, sample count, grids, schema), which prepare writes once."""
+    attrs = read_car1_attrs(path)
+    return hashlib.sha256(json.dumps(attrs, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def run_identity(cfg: Any, train_store: Path) -> dict[str, Any]:
+    """The settings a resumed run must share with the run in its folder."""
+    identity = {name: getattr(cfg, name) for name in RUN_SETTINGS}
+    identity["train_store"] = store_fingerprint(train_store)
+    return identity
+
+
+def _differences(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
+    return [f"{name} {stored.get(name)!r} there, {current[name]!r} here" for name in current
+            if stored.get(name) != current[name]]
+
+
+def checkpoint_to_resume(out: Path, resume: str, identity: dict[str, Any]) -> dict[str, Any] | None:
+    """``last.pt`` of ``out`` when this command continues that run, None for a fresh start.
+
+    resume ``auto``: continue when last.pt exists and its run identity is this command's, start
+    fresh in a folder without one; ``never``: refuse a folder that holds a run; ``require``:
+    refuse a folder without one. A run of other settings is refused, naming what differs."""
+    last = out / "last.pt"
+    if resume not in ("auto", "never", "require"):
+        raise Car1InputError(f"--resume {resume}: choose one of auto, never, require")
+    if not last.is_file():
+        if resume == "require":
+            raise Car1InputError(f"--resume require: no checkpoint {last}; start with --resume auto")
+        return None
+    if resume == "never":
+        raise Car1InputError(f"--out {out}: holds a run already (last.pt); use --resume auto to continue it or choose another folder")
+    try:
+        checkpoint = torch.load(last, map_location="cpu", weights_only=False)
+    except Exception as err:  # saves are atomic, so this is damage from outside
+        raise Car1InputError(f"{last}: cannot be read ({type(err).__name__}: {err}); move it away to start again") from None
+    if checkpoint.get("format") != CHECKPOINT_FORMAT:
+        raise Car1InputError(f"{last}: written by an older car1 (checkpoint format {checkpoint.get('format', 1)}, this car1 "
+                             f"resumes {CHECKPOINT_FORMAT}); choose another --out, or evaluate it with car1 eval")
+    differs = _differences(checkpoint["run_identity"], identity)
+    if differs:
+        raise Car1InputError(f"--out {out}: holds a run already with other settings ({'; '.join(differs)}); "
+                             "repeat that run's settings to continue it, or choose another --out")
+    return checkpoint
+
+
+def save_atomically(payload: dict[str, Any], path: Path) -> None:
+    """Write ``path`` so that it is always whole: a temporary file, fsync, then rename."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as f:
+        torch.save(payload, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def check_finite_state(model: torch.nn.Module) -> None:
+    """Refuse to checkpoint non-finite weights (the step guard should make this unreachable)."""
+    for name, tensor in model.state_dict().items():
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            raise RuntimeError(f"parameter or buffer {name} is not finite; not saving it over the last good checkpoint")
+
+
+class MetricsLog:
+    """metrics.jsonl, and TensorBoard events next to it when tensorboard is installed.
+
+    ``keep_rows`` rows of an existing file are kept (a resumed run: the rows its checkpoint had
+    seen), the rest dropped, so after any number of crashes and restarts every step has one row.
+    """
+
+    def __init__(self, out: Path, keep_rows: int, purge_step: int | None) -> None:
+        self.path = out / "metrics.jsonl"
+        kept = self.path.read_text().splitlines(keepends=True)[:keep_rows] if keep_rows and self.path.exists() else []
+        if len(kept) < keep_rows:
+            raise Car1InputError(f"{self.path}: has {len(kept)} rows, its checkpoint saw {keep_rows}; the run folder was changed")
+        tmp = self.path.with_name(".metrics.jsonl.tmp")
+        tmp.write_text("".join(kept))
+        os.replace(tmp, self.path)
+        self.rows = len(kept)
+        self._file = open(self.path, "a")
+        self._tensorboard = _tensorboard_writer(out / "tensorboard", purge_step)
+
+    def write(self, row: dict[str, Any]) -> None:
+        self._file.write(json.dumps(row) + "\n")
+        self._file.flush()
+        self.rows += 1
+        if self._tensorboard is not None:
+            for key, value in row.items():
+                if key not in ("kind", "step", "epoch") and isinstance(value, (int, float)) and math.isfinite(value):
+                    self._tensorboard.add_scalar(f"{row['kind']}/{key}", value, row["step"])
+            self._tensorboard.flush()
+
+    def close(self) -> None:
+        self._file.close()
+        if self._tensorboard is not None:
+            self._tensorboard.close()
+
+
+def _tensorboard_writer(log_dir: Path, purge_step: int | None):
+    """A SummaryWriter when tensorboard is installed (``pip install car1[tensorboard]``), else
+    None. ``purge_step``: a resumed run hides the events its checkpoint had not seen."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(log_dir), purge_step=purge_step)

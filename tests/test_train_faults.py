@@ -1,0 +1,317 @@
+"""The long run's faults: non-finite steps, kill -9 and restarts (one process and under
+torchrun), another number of processes on resume, several nodes, per-rank DropPath.
+
+Every exactness claim here is checked with one torch thread per process, where two
+uninterrupted runs are bit-identical."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from car1_data.errors import Car1InputError
+from car1_model.train import NonFiniteTrainingError, TrainConfig, train
+from tests import faults
+
+ROOT = Path(__file__).resolve().parents[1]
+TIMEOUT = 600  # a hang guard for each launch, far above what a launch takes
+
+
+@pytest.fixture(scope="module")
+def cache(train_cache) -> Path:
+    return train_cache
+
+
+def _config(cache: Path, out: Path, **kw) -> TrainConfig:
+    base = dict(cache=str(cache), out=str(out), preset="tiny", mode="camera", epochs=2, batch_size=1, effective_batch=2,
+                workers=0, limit_train=6, limit_val=2, input_scale=0.2, progress=False, seed=3)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _state(path: Path) -> dict[str, torch.Tensor]:
+    return torch.load(path, map_location="cpu", weights_only=False)["model"]
+
+
+def _assert_same_state(a: Path, b: Path) -> None:
+    sa, sb = _state(a), _state(b)
+    assert sa.keys() == sb.keys() and len(sa) > 50
+    for name in sa:
+        torch.testing.assert_close(sa[name], sb[name], rtol=0, atol=0, msg=name)
+
+
+def _rows(run: Path, kind: str | None = None) -> list[dict]:
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    return [r for r in rows if kind is None or r["kind"] == kind]
+
+
+def _skip_samples_in_checkpoint(path: Path, samples: int, samples_per_epoch: int) -> None:
+    """Move a checkpoint's data position on, as if those samples' steps never happened."""
+    checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    position = checkpoint["samples_done"] + samples
+    checkpoint["epoch"] += position // samples_per_epoch
+    checkpoint["samples_done"] = position % samples_per_epoch
+    torch.save(checkpoint, path)
+
+
+def _step_samples(records: dict, micro_per_step: int) -> dict[tuple[int, int], list[str]]:
+    """(epoch, optimiser step in the epoch) -> the sorted tokens of all ranks' micro-steps."""
+    steps: dict[tuple[int, int], list[str]] = {}
+    for (_, epoch, micro), row in records.items():
+        steps.setdefault((epoch, micro // micro_per_step), []).extend(row["tokens"])
+    return {k: sorted(v) for k, v in steps.items()}
+
+
+def _cli(cache: Path, out: Path, **options) -> list[str]:
+    args = {"--cache": cache, "--out": out, "--preset": "tiny", "--mode": "fusion", "--epochs": 2, "--batch-size": 1,
+            "--effective-batch": 2, "--workers": 1, "--limit-train": 6, "--limit-val": 2, "--input-scale": 0.2,
+            "--seed": 3, "--checkpoint-every": 0, **options}
+    return [sys.executable, "-m", "cli", "train", *[str(x) for kv in args.items() for x in kv]]
+
+
+def _wait_for_step(run: Path, step: int, process: subprocess.Popen, timeout: float = TIMEOUT) -> None:
+    """Return once metrics.jsonl has a train row of ``step`` (the process still running)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert process.poll() is None, f"the run ended (code {process.returncode}) before step {step}"
+        try:
+            if any(r["kind"] == "train" and r["step"] >= step for r in _rows(run)):
+                return
+        except (FileNotFoundError, json.JSONDecodeError):  # not written yet, or a line half-written
+            pass
+        time.sleep(0.02)
+    raise AssertionError(f"no step {step} within {timeout} s")
+
+
+def _worker_pid(tag: str, rank: int) -> int:
+    """The pid of torchrun's worker of ``rank`` among the processes started with ``tag``."""
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            env = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if f"CAR1_TEST_TAG={tag}".encode() in env and f"RANK={rank}".encode() in env and b"LOCAL_RANK=" + str(rank).encode() in env:
+            return int(pid)
+    raise AssertionError(f"no worker of rank {rank}")
+
+
+# --------------------------------------------------------------------------- non-finite steps
+
+
+def test_non_finite_steps_never_reach_the_weights(cache, tmp_path, one_thread):
+    """A NaN loss in one micro-step and an inf in one gradient: both optimiser steps are
+    skipped, and the weights equal a run in which those two steps never happened."""
+    run = _config(cache, tmp_path / "faulty", epochs=2)  # 3 steps of 2 micro-steps per epoch
+    undo = faults.install({"nan_loss": [[0, 0, 2]], "inf_grad": [[0, 1, 3]]})  # epoch 0 step 2, epoch 1 step 2
+    try:
+        result = train(run)
+    finally:
+        undo()
+    assert result["skipped_steps"] == 2 and result["step"] == 4
+    skipped = _rows(tmp_path / "faulty", "skipped")
+    assert [(r["epoch"], r["micro"]) for r in skipped] == [(0, 3), (1, 3)]
+    assert [r["step"] for r in _rows(tmp_path / "faulty", "train")] == [1, 2, 3, 4]
+
+    # the reference: stop before each faulty step, move the data position past it, resume
+    ref = tmp_path / "reference"
+    train(_config(cache, ref, epochs=2, max_steps=1))
+    _skip_samples_in_checkpoint(ref / "last.pt", 2, 6)
+    train(_config(cache, ref, epochs=2, max_steps=3))
+    _skip_samples_in_checkpoint(ref / "last.pt", 2, 6)
+    assert train(_config(cache, ref, epochs=2))["step"] == 4
+    _assert_same_state(tmp_path / "faulty" / "last.pt", ref / "last.pt")
+    lrs = lambda run: [r["lr"] for r in _rows(run, "train")]  # noqa: E731
+    assert lrs(tmp_path / "faulty") == lrs(ref)  # the schedule moved on only with good steps
+
+
+def test_consecutive_non_finite_steps_stop_the_run_with_a_good_last_checkpoint(cache, tmp_path, one_thread):
+    every_loss_from_step_2 = [[0, e, m] for e in range(2) for m in range(6) if (e, m) >= (0, 2)]
+    undo = faults.install({"nan_loss": every_loss_from_step_2})
+    try:
+        with pytest.raises(NonFiniteTrainingError, match="3 optimiser steps in a row had a non-finite loss"):
+            train(_config(cache, tmp_path / "diverged", max_bad_steps=3, checkpoint_every=0))
+    finally:
+        undo()
+    assert [r["in_a_row"] for r in _rows(tmp_path / "diverged", "skipped")] == [1, 2, 3]
+    train(_config(cache, tmp_path / "one_step", max_steps=1))
+    _assert_same_state(tmp_path / "diverged" / "last.pt", tmp_path / "one_step" / "last.pt")
+    assert all(torch.isfinite(t).all() for t in _state(tmp_path / "diverged" / "last.pt").values() if t.is_floating_point())
+
+
+def test_non_finite_steps_under_ddp_every_rank_skips(cache, tmp_path):
+    """2 gloo ranks: rank 1's loss is NaN in a micro-step inside no_sync (step 2); at step 3
+    only rank 0 sees an inf gradient. Every rank skips both; the weights equal a 2-rank run
+    in which those steps never happened."""
+    common = {"--mode": "camera", "--epochs": 4, "--effective-batch": 4, "--workers": 0, "--checkpoint-every": 30,
+              "--nproc-per-node": 2}  # 6 samples / (2 ranks x 1 x 2 accumulation): 1 step per epoch
+    spec = {"nan_loss": [[1, 1, 0]], "inf_grad": [[0, 2, 1]]}
+    faulty, ref = tmp_path / "faulty", tmp_path / "reference"
+    done = subprocess.run(_cli(cache, faulty, **common), env=faults.subprocess_env(tmp_path, ROOT, spec),
+                          capture_output=True, text=True, timeout=TIMEOUT)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.count("non-finite loss or gradient, step skipped") == 2  # rank 0 reports, once each
+    assert [(r["epoch"], r["step"]) for r in _rows(faulty, "skipped")] == [(1, 1), (2, 1)]
+    env = faults.subprocess_env(tmp_path, ROOT)
+    for options in ({"--max-steps": 1}, {}):
+        done = subprocess.run(_cli(cache, ref, **common, **options), env=env, capture_output=True, text=True, timeout=TIMEOUT)
+        assert done.returncode == 0, done.stderr[-3000:]
+        if options:
+            _skip_samples_in_checkpoint(ref / "last.pt", 8, 4)  # epochs 1 and 2 never happened
+    _assert_same_state(faulty / "last.pt", ref / "last.pt")
+    assert [r["step"] for r in _rows(faulty, "train")] == [1, 2]
+
+
+# --------------------------------------------------------------------------- kill -9 and restarts
+
+
+def test_kill_9_mid_epoch_then_the_same_command_continues_exactly(cache, tmp_path, one_thread):
+    """One process, a loader worker process, fusion (PTv3's order shuffles draw random
+    numbers): kill -9 one step into epoch 2, run the same command again."""
+    straight = train(_config(cache, tmp_path / "straight", mode="fusion", workers=1, checkpoint_every=0))
+    assert straight["step"] == 6
+    run = tmp_path / "killed"
+    command = _cli(cache, run)
+    env = faults.subprocess_env(tmp_path, ROOT)
+    process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for_step(run, 4, process)
+        process.send_signal(signal.SIGKILL)
+    finally:
+        process.wait(timeout=60)
+    assert process.returncode == -signal.SIGKILL
+    killed_at = max(r["step"] for r in _rows(run, "train"))
+    assert 4 <= killed_at < 6
+    done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=TIMEOUT)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "resuming" in done.stdout
+    _assert_same_state(tmp_path / "straight" / "last.pt", run / "last.pt")
+    train_rows = _rows(run, "train")
+    assert [r["step"] for r in train_rows] == [1, 2, 3, 4, 5, 6]  # no duplicate rows of the redone steps
+    assert [r["total"] for r in train_rows] == [r["total"] for r in _rows(tmp_path / "straight", "train")]
+    assert [r["epoch"] for r in _rows(run, "val")] == [1, 2]
+    assert len(_rows(run, "resume")) == 1
+    # TensorBoard sees one value per step too (the resumed writer purged the killed run's tail)
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run / "tensorboard"))
+    events.Reload()
+    assert [e.step for e in events.Scalars("train/total")] == [1, 2, 3, 4, 5, 6]
+    # a finished run: the same command again does nothing and says so
+    again = subprocess.run(command, env=env, capture_output=True, text=True, timeout=TIMEOUT)
+    assert again.returncode == 0 and "done: 6 steps" in again.stdout
+
+
+@pytest.fixture(scope="module")
+def ddp_straight(cache, tmp_path_factory):
+    """An uninterrupted 2-rank run (gloo), with DropPath on and every micro-step recorded."""
+    tmp = tmp_path_factory.mktemp("ddp_straight")
+    record = tmp / "record"
+    record.mkdir()
+    spec = {"drop_path": 0.3, "record": str(record)}
+    done = subprocess.run(_cli(cache, tmp / "run", **{"--nproc-per-node": 2}), env=faults.subprocess_env(tmp, ROOT, spec),
+                          capture_output=True, text=True, timeout=TIMEOUT)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return tmp / "run", faults.read_records(record)
+
+
+def test_ranks_draw_their_own_drop_path_masks_reproducibly(ddp_straight):
+    _, records = ddp_straight
+    positions = sorted({(e, m) for _, e, m in records})
+    assert len(positions) == 6  # 2 epochs x 3 micro-steps per rank
+    assert all(records[(r, e, m)]["drop_path_masks"] for r in (0, 1) for e, m in positions)
+    differ = [(e, m) for e, m in positions if records[(0, e, m)]["drop_path_masks"] != records[(1, e, m)]["drop_path_masks"]]
+    assert differ == positions  # every step: rank 0 and rank 1 drew different masks
+    tokens = [records[(r, e, m)]["tokens"] for r in (0, 1) for e, m in positions]
+    assert tokens[0] != tokens[len(positions)]  # and trained on different samples
+
+
+def test_kill_9_one_rank_under_torchrun_restarts_and_continues_exactly(cache, tmp_path, ddp_straight):
+    """car1 train --nproc-per-node 2 --max-restarts 1: kill -9 rank 1 one step into epoch 2;
+    torchrun restarts both ranks, which continue from last.pt to the uninterrupted weights."""
+    straight, straight_records = ddp_straight
+    record = tmp_path / "record"
+    record.mkdir()
+    env = faults.subprocess_env(tmp_path, ROOT, {"drop_path": 0.3, "record": str(record)})
+    env["CAR1_TEST_TAG"] = tag = f"kill-{os.getpid()}-{time.monotonic_ns()}"
+    run = tmp_path / "run"
+    process = subprocess.Popen(_cli(cache, run, **{"--nproc-per-node": 2, "--max-restarts": 1}), env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for_step(run, 4, process)
+        os.kill(_worker_pid(tag, 1), signal.SIGKILL)
+        stdout, stderr = process.communicate(timeout=TIMEOUT)
+    finally:
+        process.kill()
+    assert process.returncode == 0, stderr[-3000:]
+    resumes = _rows(run, "resume")
+    assert len(resumes) == 1 and resumes[0]["restart"] == 1 and resumes[0]["step"] >= 3
+    _assert_same_state(straight / "last.pt", run / "last.pt")
+    assert [r["step"] for r in _rows(run, "train")] == [1, 2, 3, 4, 5, 6]
+    assert [r["total"] for r in _rows(run, "train")] == [r["total"] for r in _rows(straight, "train")]
+    records = faults.read_records(record)
+    assert records.keys() == straight_records.keys()
+    for key, row in records.items():  # the redone micro-steps drew the same masks, on the same samples
+        assert (row["tokens"], row["drop_path_masks"]) == (straight_records[key]["tokens"], straight_records[key]["drop_path_masks"])
+    assert any(row["restart"] == 1 for row in records.values())
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_nodes_of_one_process_equal_one_node_of_two(cache, tmp_path, ddp_straight):
+    """Two car1 train launches as 2 nodes x 1 process (c10d rendezvous on 127.0.0.1)."""
+    straight, _ = ddp_straight
+    run = tmp_path / "run"
+    env = faults.subprocess_env(tmp_path, ROOT, {"drop_path": 0.3})
+    nodes = {"--nnodes": 2, "--nproc-per-node": 1, "--rdzv-endpoint": f"127.0.0.1:{_free_port()}"}
+    launches = [subprocess.Popen(_cli(cache, run, **nodes), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 text=True) for _ in range(2)]
+    outputs = [p.communicate(timeout=TIMEOUT) for p in launches]
+    for p, (_, err) in zip(launches, outputs):
+        assert p.returncode == 0, err[-3000:]
+    assert sum("2 process(es)" in out for out, _ in outputs) == 1  # the node holding rank 0 reports
+    _assert_same_state(straight / "last.pt", run / "last.pt")
+
+
+# --------------------------------------------------------------------------- another number of processes
+
+
+def test_resume_on_two_processes_keeps_the_global_sample_order(cache, tmp_path, one_thread):
+    """1 process x batch 1 x accumulation 2 stopped after step 1, resumed as 2 processes x
+    batch 1: every later optimiser step trains on the samples the 1-process run used."""
+    record = tmp_path / "record_straight"
+    record.mkdir()
+    undo = faults.install({"record": str(record)})
+    try:
+        train(_config(cache, tmp_path / "straight"))
+    finally:
+        undo()
+    straight = _step_samples(faults.read_records(record), 2)
+    run = tmp_path / "run"
+    train(_config(cache, run, max_steps=1))
+    record = tmp_path / "record_resumed"
+    record.mkdir()
+    env = faults.subprocess_env(tmp_path, ROOT, {"record": str(record)})
+    done = subprocess.run(_cli(cache, run, **{"--mode": "camera", "--workers": 0, "--nproc-per-node": 2}), env=env,
+                          capture_output=True, text=True, timeout=TIMEOUT)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "batch 1 x 2 x 1 accumulation = 2" in done.stdout and "resuming" in done.stdout
+    resumed = _step_samples(faults.read_records(record), 1)
+    assert resumed == {k: v for k, v in straight.items() if k != (0, 0)}  # step 1 was done by the 1-process run
+    assert [r["step"] for r in _rows(run, "train")] == [1, 2, 3, 4, 5, 6]
+    # a split of the effective batch that does not divide it is refused
+    with pytest.raises(Car1InputError, match="--effective-batch 2 is not a multiple of --batch-size 3"):
+        train(_config(cache, run, batch_size=3))
+    with pytest.raises(Car1InputError, match="effective_batch 2 there, 4 here"):
+        train(_config(cache, run, effective_batch=4))
