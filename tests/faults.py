@@ -13,8 +13,11 @@ spec keys (all optional):
 from __future__ import annotations
 
 import hashlib
+import importlib.abc
+import importlib.util
 import json
 import os
+import sys
 from pathlib import Path
 from typing import Callable
 
@@ -24,8 +27,34 @@ SITECUSTOMIZE = "import tests.faults\ntests.faults.install_from_env()\n"
 
 
 def install_from_env() -> None:
-    if os.environ.get(ENV):
-        install(json.loads(os.environ[ENV]))
+    """Install the spec once car1_model.train is imported (processes that never train, such
+    as torchrun's agent, never pay for importing it)."""
+    if not os.environ.get(ENV):
+        return
+    spec = json.loads(os.environ[ENV])
+    if "car1_model.train" in sys.modules:
+        install(spec)
+    else:
+        sys.meta_path.insert(0, _InstallAfterImport(spec))
+
+
+class _InstallAfterImport(importlib.abc.MetaPathFinder):
+    def __init__(self, spec: dict) -> None:
+        self.spec = spec
+
+    def find_spec(self, name, path, target=None):
+        if name != "car1_model.train":
+            return None
+        sys.meta_path.remove(self)
+        module_spec = importlib.util.find_spec(name)
+        execute = module_spec.loader.exec_module
+
+        def exec_module(module):
+            execute(module)
+            install(self.spec)
+
+        module_spec.loader.exec_module = exec_module
+        return module_spec
 
 
 def subprocess_env(tmp: Path, root: Path, spec: dict | None = None) -> dict[str, str]:

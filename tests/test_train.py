@@ -245,3 +245,40 @@ def test_train_nproc_per_node_launches_torchrun(cache, tmp_path):
     assert done.stdout.count("done: 1 steps") == 1  # rank 0 alone reports
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["kind"] for r in rows] == ["train", "val"]
+
+
+def test_image_weights_auto_offline_refused_before_anything_is_written(cache, tmp_path, monkeypatch):
+    """The full preset's default (--image-weights auto: timm's ImageNet weights) on a machine
+    that is offline and has no cached copy: one line saying how to get them, exit 2, no run folder."""
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "empty-hub-cache"))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    out = tmp_path / "run"
+    result = CliRunner().invoke(app, ["train", "--cache", str(cache), "--out", str(out), "--preset", "full"])
+    assert result.exit_code == 2, result.output
+    lines = [line for line in result.output.splitlines() if line.strip()]
+    assert len(lines) == 1 and "efficientvit_l2.r384_in1k" in lines[0], result.output
+    assert "hf download timm/efficientvit_l2.r384_in1k" in lines[0] and "--image-weights none" in lines[0]
+    assert not out.exists()
+
+
+def test_run_records_the_image_weights_it_started_from(cache, tmp_path, one_thread):
+    import hashlib
+
+    import timm
+
+    torch.manual_seed(11)
+    weights = tmp_path / "b0.pth"
+    torch.save(timm.create_model("efficientvit_b0").state_dict(), weights)
+    digest = hashlib.sha256(weights.read_bytes()).hexdigest()
+    run = tmp_path / "run"
+    train(_config(cache, run, epochs=1, max_steps=1, limit_train=2, image_weights=str(weights)))
+    used = json.loads((run / "config.json").read_text())["image_weights_used"]
+    assert used["source"] == "file" and used["sha256"] == digest and used["path"] == str(weights.resolve())
+    checkpoint = torch.load(run / "last.pt", map_location="cpu", weights_only=False)
+    assert checkpoint["image_weights"] == used
+    train(_config(cache, tmp_path / "default", epochs=1, max_steps=1, limit_train=2))  # tiny + auto: random init
+    assert json.loads((tmp_path / "default" / "config.json").read_text())["image_weights_used"]["source"] == "none"
