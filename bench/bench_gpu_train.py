@@ -49,7 +49,9 @@ def main() -> None:
     subprocess.run([*car1, "train", "--cache", str(cache), "--out", str(run), "--preset", "full",
                     "--batch-size", str(args.batch_size), "--effective-batch", str(args.batch_size),
                     "--workers", str(args.workers), "--epochs", str(epochs), "--max-steps", str(args.steps),
-                    "--limit-val", "4"], check=True, env=env)
+                    "--limit-val", "4",
+                    "--image-weights", "none"],  # timing only; the GPU machine is offline
+                   check=True, env=env)
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
     steps = [r for r in rows if r["kind"] == "train"][10:]
     step_s = np.array([r["step_s"] for r in steps])
