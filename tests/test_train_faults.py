@@ -20,6 +20,7 @@ import torch
 from car1_data.errors import Car1InputError
 from car1_model.train import NonFiniteTrainingError, TrainConfig, train
 from tests import faults
+from tests.test_train import _config as tiny_run_config
 
 ROOT = Path(__file__).resolve().parents[1]
 TIMEOUT = 600  # a hang guard for each launch, far above what a launch takes
@@ -31,10 +32,8 @@ def cache(train_cache) -> Path:
 
 
 def _config(cache: Path, out: Path, **kw) -> TrainConfig:
-    base = dict(cache=str(cache), out=str(out), preset="tiny", mode="camera", epochs=2, batch_size=1, effective_batch=2,
-                workers=0, limit_train=6, limit_val=2, input_scale=0.2, progress=False, seed=3)
-    base.update(kw)
-    return TrainConfig(**base)
+    """test_train's tiny camera run on 6 training samples: 3 steps of 2 micro-steps per epoch."""
+    return tiny_run_config(cache, out, **{"limit_train": 6, **kw})
 
 
 def _state(path: Path) -> dict[str, torch.Tensor]:
@@ -204,9 +203,13 @@ def test_kill_9_mid_epoch_then_the_same_command_continues_exactly(cache, tmp_pat
     events = EventAccumulator(str(run / "tensorboard"))
     events.Reload()
     assert [e.step for e in events.Scalars("train/total")] == [1, 2, 3, 4, 5, 6]
-    # a finished run: the same command again does nothing and says so
-    again = subprocess.run(command, env=env, capture_output=True, text=True, timeout=TIMEOUT)
-    assert again.returncode == 0 and "done: 6 steps" in again.stdout
+    # a finished run: the same settings again do nothing more
+    again = train(_config(cache, run, mode="fusion", workers=1, checkpoint_every=0))
+    assert again["step"] == 6 and [r["step"] for r in _rows(run, "train")] == [1, 2, 3, 4, 5, 6]
+    _assert_same_state(tmp_path / "straight" / "last.pt", run / "last.pt")
+
+
+DDP = {"--nproc-per-node": 2, "--workers": 0}  # in-process loading: the loader-worker case is tested above
 
 
 @pytest.fixture(scope="module")
@@ -216,7 +219,7 @@ def ddp_straight(cache, tmp_path_factory):
     record = tmp / "record"
     record.mkdir()
     spec = {"drop_path": 0.3, "record": str(record)}
-    done = subprocess.run(_cli(cache, tmp / "run", **{"--nproc-per-node": 2}), env=faults.subprocess_env(tmp, ROOT, spec),
+    done = subprocess.run(_cli(cache, tmp / "run", **DDP), env=faults.subprocess_env(tmp, ROOT, spec),
                           capture_output=True, text=True, timeout=TIMEOUT)
     assert done.returncode == 0, done.stderr[-3000:]
     return tmp / "run", faults.read_records(record)
@@ -242,7 +245,7 @@ def test_kill_9_one_rank_under_torchrun_restarts_and_continues_exactly(cache, tm
     env = faults.subprocess_env(tmp_path, ROOT, {"drop_path": 0.3, "record": str(record)})
     env["CAR1_TEST_TAG"] = tag = f"kill-{os.getpid()}-{time.monotonic_ns()}"
     run = tmp_path / "run"
-    process = subprocess.Popen(_cli(cache, run, **{"--nproc-per-node": 2, "--max-restarts": 1}), env=env,
+    process = subprocess.Popen(_cli(cache, run, **DDP, **{"--max-restarts": 1}), env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         _wait_for_step(run, 4, process)
@@ -274,7 +277,7 @@ def test_two_nodes_of_one_process_equal_one_node_of_two(cache, tmp_path, ddp_str
     straight, _ = ddp_straight
     run = tmp_path / "run"
     env = faults.subprocess_env(tmp_path, ROOT, {"drop_path": 0.3})
-    nodes = {"--nnodes": 2, "--nproc-per-node": 1, "--rdzv-endpoint": f"127.0.0.1:{_free_port()}"}
+    nodes = {**DDP, "--nnodes": 2, "--nproc-per-node": 1, "--rdzv-endpoint": f"127.0.0.1:{_free_port()}"}
     launches = [subprocess.Popen(_cli(cache, run, **nodes), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                  text=True) for _ in range(2)]
     outputs = [p.communicate(timeout=TIMEOUT) for p in launches]
