@@ -23,12 +23,22 @@ CONDITIONS: tuple[str, ...] = ("day", "night", "rain")
 THRESHOLD = 0.5
 
 
+def band_name(lo: float, hi: float) -> str:
+    return f"{lo:g}-{hi:g}m"
+
+
 def distance_band_masks(device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
     """Band name -> (200, 200) bool mask of the cells whose centre falls in the band."""
     x, y = GRID_200.cell_centers()
     chebyshev = np.maximum(np.abs(x), np.abs(y))
-    return {f"{lo:g}-{hi:g}m": torch.as_tensor((chebyshev >= lo) & (chebyshev < hi), device=device)
+    return {band_name(lo, hi): torch.as_tensor((chebyshev >= lo) & (chebyshev < hi), device=device)
             for lo, hi in DISTANCE_BANDS}
+
+
+# The counters every VehicleIoU holds from the start, whether or not it saw a sample: ranks
+# of a distributed evaluation then all hold the same names, in the same order, and can add
+# their sums with one all-reduce (a rank given no samples contributes zeros).
+FIXED_COUNTERS: tuple[str, ...] = ("vehicle", "vehicle_all") + tuple(f"vehicle@{band_name(lo, hi)}" for lo, hi in DISTANCE_BANDS)
 
 
 def condition_of(night: bool, rain: bool) -> list[str]:
@@ -60,11 +70,17 @@ class IoUCounter:
 
 @dataclass
 class VehicleIoU:
-    """Accumulates every protocol, band and condition over a split."""
+    """Accumulates every protocol, band and condition over a split. The protocols and bands
+    (``FIXED_COUNTERS``) exist from the start; a condition's counter appears with the first
+    sample given that condition."""
 
     threshold: float = THRESHOLD
     counters: dict[str, IoUCounter] = field(default_factory=dict)
     _bands: dict[str, torch.Tensor] | None = None
+
+    def __post_init__(self) -> None:
+        for name in FIXED_COUNTERS:
+            self._counter(name)
 
     def _counter(self, name: str) -> IoUCounter:
         return self.counters.setdefault(name, IoUCounter())
