@@ -14,7 +14,8 @@ The pieces of PTv3 (Wu et al. 2024), each as a small module or function:
 
 Points of all samples are concatenated; ``offsets`` (B,) holds each sample's cumulative end
 index (Pointcept's convention) and the batch index is part of every voxel key and code, so
-samples never mix. A sample may have no points.
+samples never mix. A sample may have no points, and so may the whole batch (the output is
+then empty, yet connected to every parameter: see ``zeros_through``).
 """
 from __future__ import annotations
 
@@ -43,6 +44,23 @@ def offsets_to_batch(offsets: torch.Tensor) -> torch.Tensor:
     """(B,) cumulative end indices -> (N,) sample index of every point."""
     counts = offsets_to_counts(offsets)
     return torch.repeat_interleave(torch.arange(len(offsets), device=offsets.device), counts)
+
+
+def zeros_through(module: nn.Module, like: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
+    """Zeros of ``shape`` (``like``'s dtype and device), the output of a branch given no points,
+    that in training still reach every parameter of ``module``, each with an exactly zero
+    gradient. Under DistributedDataParallel a rank whose batch has no radar points must
+    still produce a gradient for every parameter its peers produce one for: DDP's reducer
+    waits for all of them (or reports the unused ones), and the ranks would stall in the
+    gradient all-reduce. Without autograd (evaluation) these are plain zeros."""
+    zeros = like.new_zeros(shape)
+    params = [p for p in module.parameters() if p.requires_grad]
+    if not torch.is_grad_enabled() or not params:
+        return zeros
+    # the sum of no elements of each parameter: exactly 0 whatever the values (even non-finite
+    # ones), and its gradient is a zero tensor of the parameter's shape
+    anchor = torch.stack([p.reshape(-1)[:0].sum().to(zeros.dtype) for p in params]).sum()
+    return zeros + anchor
 
 
 def voxel_keys(batch: torch.Tensor, coords: torch.Tensor, extent: int) -> torch.Tensor:
@@ -413,8 +431,8 @@ class PointTransformerV3(nn.Module):
 
     def forward(self, feat: torch.Tensor, coords: torch.Tensor, batch: torch.Tensor, num_samples: int) -> torch.Tensor:
         cfg = self.cfg
-        if feat.shape[0] == 0:
-            return feat.new_zeros((0, cfg.out_channels))
+        if feat.shape[0] == 0:  # zeros with a (zero) gradient path to every parameter: see zeros_through
+            return zeros_through(self, feat, (0, cfg.out_channels))
         shuffle = cfg.shuffle_orders and self.training
         level = build_level(coords, batch, num_samples, cfg.orders, shuffle, cfg.cpe_kernel)
         stem_table = neighbour_table(coords, batch, cfg.stem_kernel) if cfg.stem_kernel != cfg.cpe_kernel else level.cpe_table

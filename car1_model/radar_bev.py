@@ -18,7 +18,7 @@ from car1_data.conventions import GRID_256, BevGrid
 from .config import PTv3Config, RadarBevConfig
 from .geometry import bev_cell_index
 from .layers import ConvBnAct
-from .ptv3 import PointTransformerV3, grid_sample_points, offsets_to_batch
+from .ptv3 import PointTransformerV3, grid_sample_points, offsets_to_batch, zeros_through
 
 
 def scatter_to_bev(
@@ -86,9 +86,9 @@ class RadarBranch(nn.Module):
         if points.shape[0] != batch.shape[0]:
             raise ValueError(f"radar_offsets end at {batch.shape[0]} but there are {points.shape[0]} radar points")
         c = self.ptv3_cfg.out_channels
-        if points.shape[0] == 0:
+        if points.shape[0] == 0:  # an empty map, still reaching PTv3's parameters (zero gradients: DDP needs them)
             s = self.grid.size
-            return features.new_zeros((num_samples, c, s, s))
+            return zeros_through(self.ptv3, features, (num_samples, c, s, s))
         origin = (self.grid.x0, self.grid.y0, self.ptv3_cfg.z_min)
         voxels = grid_sample_points(points[:, :3], features, batch, self.ptv3_cfg.grid_size, origin)
         voxel_feat = self.ptv3(voxels.feat, voxels.coords, voxels.batch, num_samples)

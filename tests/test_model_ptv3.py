@@ -207,3 +207,39 @@ def test_ptv3_samples_do_not_mix_and_tiny_clouds_work():
         together = net(feat, coords, batch, 2)
         alone = net(feat_a, coords_a, torch.zeros(90, dtype=torch.long), 1)
     torch.testing.assert_close(together[:90], alone, rtol=1e-5, atol=1e-5)
+
+
+# --------------------------------------------------------------------------- a batch with no points
+
+
+def test_no_points_gives_zeros_with_a_zero_gradient_for_every_parameter():
+    """A batch without radar points (a DDP rank can get one) outputs the zeros it always did,
+    yet every PTv3 parameter receives an exactly zero gradient, so DDP's reducer, which waits
+    for a gradient of every parameter on every rank, completes on that rank too."""
+    from car1_model.radar_bev import RadarBranch
+
+    torch.manual_seed(0)
+    cfg = preset("tiny")
+    branch = RadarBranch(cfg.ptv3, cfg.radar_bev).train()
+    points, features, offsets = torch.zeros(0, 3), torch.zeros(0, cfg.ptv3.in_channels), torch.zeros(2, dtype=torch.long)
+    # PTv3 alone: an empty output
+    empty = branch.ptv3(features, torch.zeros(0, 3, dtype=torch.long), torch.zeros(0, dtype=torch.long), 2)
+    assert empty.shape == (0, cfg.ptv3.out_channels) and empty.dtype == features.dtype
+    empty.sum().backward()
+    assert all(p.grad is not None and not p.grad.any() for p in branch.ptv3.parameters())
+    branch.zero_grad(set_to_none=True)
+    # the branch: the scattered map is exactly zeros, the output what the pyramid makes of zeros
+    bev = branch.point_bev(points, features, offsets)
+    assert torch.equal(bev, torch.zeros(2, cfg.ptv3.out_channels, 256, 256))
+    with torch.no_grad():
+        expected = branch.pyramid(torch.zeros_like(bev))
+    out = branch(points, features, offsets)
+    assert torch.equal(out, expected)
+    out.square().mean().backward()
+    missing = [n for n, p in branch.named_parameters() if p.grad is None]
+    assert missing == []
+    nonzero = [n for n, p in branch.ptv3.named_parameters() if p.grad.any()]
+    assert nonzero == []
+    assert any(p.grad.any() for p in branch.pyramid.parameters())  # the pyramid trains as before
+    with torch.no_grad():  # evaluation: plain zeros, no graph
+        assert not branch.point_bev(points, features, offsets).requires_grad
