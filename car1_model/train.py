@@ -63,7 +63,7 @@ class TrainConfig:
     resume: str = "auto"  # auto (continue the run in `out` if there is one) | never | require
     checkpoint_every: float = 30.0  # minutes between last.pt saves inside an epoch (0: every step)
     max_bad_steps: int = 20  # stop after this many consecutive skipped (non-finite) optimiser steps
-    collective_timeout: float = 30.0  # minutes a collective may wait for a peer before failing
+    collective_timeout: float = 15.0  # minutes a collective may wait for a peer before failing
     max_steps: int | None = None  # stop after this many optimiser steps (smoke runs, benchmarks)
     limit_train: int | None = None  # use only the first N training samples
     limit_val: int | None = None
@@ -180,8 +180,17 @@ def plot_curves(metrics_path: Path, png_path: Path) -> None:
 @torch.no_grad()
 def validate(model: torch.nn.Module, loader, device: torch.device, amp_dtype, distributed: bool,
              modality: str | None = None, progress: bool = False) -> dict[str, float]:
-    """IoU summed over the loader's samples (all ranks' sums added before dividing)."""
+    """IoU summed over the loader's samples (all ranks' sums added before dividing).
+
+    Pass the bare module, not its DDP wrapper: DDP's forward broadcasts buffers, a collective
+    that ranks with fewer validation samples (ShardSampler does not pad) would not all join.
+    Every rank evaluates rank 0's BatchNorm statistics, the ones its checkpoints hold."""
+    if isinstance(model, DistributedDataParallel):
+        raise TypeError("validate() takes the bare module (model.module), not the DDP wrapper")
     final_size = loader.dataset.image_aug.final_size
+    if distributed:
+        for buffer in model.buffers():
+            dist.broadcast(buffer, 0)
     model.eval()
     metric = VehicleIoU()
     for batch in tqdm(loader, desc="val", unit="batch", disable=not progress, leave=False, dynamic_ncols=True):
@@ -433,7 +442,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         if micro_done == micro_per_epoch:
             epoch, micro_done = epoch + 1, 0
         # ---- validation and checkpoints at each epoch end (and at the final step)
-        results = validate(net, val_loader, device, amp_dtype, distributed)
+        results = validate(model, val_loader, device, amp_dtype, distributed)
         if master:
             log.write({"kind": "val", "step": step, "epoch": epoch, **results})
             tqdm.write(f"epoch {epoch}: val vehicle IoU {results.get('vehicle', float('nan')):.2f}")

@@ -44,7 +44,7 @@ def train_command(
     image_warp: str = typer.Option("auto", "--image-warp", help="Where images are resized/cropped/rotated: auto (the GPU on CUDA, else the loader), cpu or device."),
     amp: str = typer.Option("auto", "--amp", help="auto (bf16 on CUDA), bf16 or off."),
     device: str = typer.Option("auto", "--device", help="auto, cuda or cpu."),
-    collective_timeout: float = typer.Option(30.0, "--collective-timeout", help="Minutes a rank waits in a collective for a peer before failing."),
+    collective_timeout: float = typer.Option(15.0, "--collective-timeout", help="Minutes a rank waits in a collective for a peer before failing."),
     nproc_per_node: int = typer.Option(1, "--nproc-per-node", help="Processes (GPUs) on this node: >1 launches torchrun itself."),
     max_restarts: int = typer.Option(0, "--max-restarts", help="torchrun restarts of all ranks after a worker failure; each restart resumes from last.pt."),
     nnodes: int = typer.Option(1, "--nnodes", help="Nodes; run the same command on each (with --rdzv-endpoint)."),
@@ -63,7 +63,10 @@ def train_command(
             raise fail(f"{name} {value}: choose one of {', '.join(allowed)}")
     launcher = torchrun_command(sys.argv[1:], nproc_per_node, max_restarts, nnodes, rdzv_endpoint, rdzv_id, out)
     if launcher is not None and "LOCAL_RANK" not in os.environ:
-        raise typer.Exit(subprocess.call(launcher))
+        # restarted workers must not reuse the previous attempt's store addresses (pytorch#135712:
+        # with the agent's store shared, gloo restarts hang or are refused)
+        env = {"TORCH_DISABLE_SHARE_RDZV_TCP_STORE": "1", **os.environ}
+        raise typer.Exit(subprocess.call(launcher, env=env))
     from car1_model.train import NonFiniteTrainingError, TrainConfig, train
 
     config = TrainConfig(

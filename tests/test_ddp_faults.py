@@ -121,9 +121,6 @@ def _rows(out: Path, kind: str) -> list[dict]:
     return [r for r in map(json.loads, (out / "metrics.jsonl").read_text().splitlines()) if r["kind"] == kind]
 
 
-@pytest.mark.xfail(strict=True, reason="needs validate() in car1_model/train.py to evaluate the bare module, not the DDP "
-                   "wrapper: DDP's forward broadcasts buffers at the first batch after a training step, a collective the "
-                   "rank with no sample never joins (see the ddp-faults branch's report)")
 def test_a_rank_without_validation_samples(cache, tmp_path, monkeypatch):
     """limit_val=1 on 2 ranks: rank 1 validates nothing, its sums are zeros under the same
     counter names, and the val row equals one process evaluating the saved weights on that
@@ -135,8 +132,7 @@ def test_a_rank_without_validation_samples(cache, tmp_path, monkeypatch):
     from car1_model.metrics import FIXED_COUNTERS, VehicleIoU
 
     out = tmp_path / "run"
-    code, log, elapsed, ranks = _launch(tmp_path, _config(cache, out, limit_val=1), {"iou_threshold": -1.0},
-                                        watchdog_s=45)  # the xfail's cost: drop with the marker
+    code, log, elapsed, ranks = _launch(tmp_path, _config(cache, out, limit_val=1), {"iou_threshold": -1.0})
     assert code == 0, log[-3000:]
     assert elapsed < BOUND_S, elapsed
     assert [r["result"]["step"] for r in (ranks[0], ranks[1])] == [1, 1]
