@@ -149,6 +149,9 @@ def to_device(batch: dict[str, Any], device: torch.device, final_size: tuple[int
     return moved
 
 
+PLOT_EVERY_S = 600.0  # curves.png at an epoch end at most this often (a plot costs seconds), and at the end
+
+
 def plot_curves(metrics_path: Path, png_path: Path) -> None:
     """Loss parts and learning rate per step, val IoU per epoch."""
     import matplotlib
@@ -363,7 +366,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
 
     bar = tqdm(total=stop_at, initial=step, desc="train", unit="step", disable=not (master and cfg.progress),
                dynamic_ncols=True)
-    last_save = time.monotonic()
+    last_save = last_plot = time.monotonic()
 
     # ---- the loop
     model.train()
@@ -453,9 +456,12 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         last_save = time.monotonic()
         if improved:
             save("best.pt")
-        if master:
+        if master and time.monotonic() - last_plot >= PLOT_EVERY_S:
             plot_curves(out / "metrics.jsonl", out / "curves.png")
+            last_plot = time.monotonic()
     bar.close()
+    if master:
+        plot_curves(out / "metrics.jsonl", out / "curves.png")
     if log:
         log.close()
     if distributed:

@@ -1,4 +1,5 @@
-"""Training: DDP equals one process on the same global batch, exact resume, checkpoints, eval."""
+"""Training: DDP equals one process on the same global batch, the device image warp, image weights,
+eval. Resume, restarts and faults: test_train_faults.py."""
 from __future__ import annotations
 
 import json
@@ -40,35 +41,6 @@ def test_lr_schedule_one_cycle():
     assert factors[0] == pytest.approx(0.1) and factors[9] == pytest.approx(1.0)
     assert all(a >= b for a, b in zip(factors[10:], factors[11:]))  # cosine decay
     assert factors[-1] < 1e-3 and lr_factor(100, 100, 10) == 0.0
-
-
-def test_resume_continues_exactly(cache, tmp_path, one_thread):
-    straight = train(_config(cache, tmp_path / "straight", epochs=2))
-    assert straight["step"] == 4
-    first = train(_config(cache, tmp_path / "resumed", epochs=2, max_steps=1))  # stops mid-epoch
-    assert first["step"] == 1
-    with pytest.raises(Car1InputError, match="holds a run already"):
-        train(_config(cache, tmp_path / "resumed", epochs=2, resume="never"))
-    with pytest.raises(Car1InputError, match=r"holds a run already with other settings \(epochs 2 there, 3 here\)"):
-        train(_config(cache, tmp_path / "resumed", epochs=3))
-    with pytest.raises(Car1InputError, match="--resume require: no checkpoint"):
-        train(_config(cache, tmp_path / "new", resume="require"))
-    second = train(_config(cache, tmp_path / "resumed", epochs=2))  # --resume auto, the default
-    assert second["step"] == 4
-    a, b = _params(tmp_path / "straight" / "last.pt"), _params(tmp_path / "resumed" / "last.pt")
-    for name in a:
-        torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
-    rows = [json.loads(line) for line in (tmp_path / "straight" / "metrics.jsonl").read_text().splitlines()]
-    train_rows = [r for r in rows if r["kind"] == "train"]
-    assert [r["step"] for r in train_rows] == [1, 2, 3, 4]
-    assert {"total", "bce", "dice", "aux_bce", "lr", "samples_per_s", "data_wait_s"} <= set(train_rows[0])
-    assert train_rows[0]["lr"] == pytest.approx(3e-4 * 0.5)  # warm-up: 2 steps per epoch
-    assert [r["epoch"] for r in rows if r["kind"] == "val"] == [1, 2] and "vehicle" in rows[-1]
-    resumed_rows = [json.loads(line) for line in (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()]
-    assert [r["lr"] for r in resumed_rows if r["kind"] == "train"] == [r["lr"] for r in train_rows]
-    assert (tmp_path / "straight" / "curves.png").stat().st_size > 1000 and (tmp_path / "straight" / "best.pt").exists()
-    with pytest.raises(Car1InputError, match="mode 'camera' there, 'radar' here"):
-        train(_config(cache, tmp_path / "resumed", epochs=2, mode="radar"))
 
 
 def test_device_image_warp_trains_like_the_loader_warp(cache, tmp_path):
@@ -154,7 +126,7 @@ def test_ddp_two_processes_equal_one_process_on_the_global_batch(cache, tmp_path
     rows = [json.loads(line) for line in (tmp_path / "ddp" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows if r["kind"] == "train"] == [1]
     assert rows[0]["grad_norm"] > 0 and rows[0]["lr"] > 0  # a real step was taken
-    assert sorted(p.name for p in (tmp_path / "ddp").iterdir()) == ["best.pt", "config.json", "curves.png", "last.pt", "metrics.jsonl"]
+    assert sorted(p.name for p in (tmp_path / "ddp").iterdir()) == ["best.pt", "config.json", "curves.png", "last.pt", "metrics.jsonl", "tensorboard"]
 
 
 def test_vehicle_iou_protocols_by_hand():
@@ -230,21 +202,6 @@ def test_eval_command_and_bad_input(cache, tmp_path):
     fails("store is incomplete", "eval", "--cache", other, "--checkpoint", checkpoint)
     fails("holds a run already", "train", "--cache", cache, "--out", tmp_path / "run", "--preset", "tiny")
     fails("--mode both: choose one of", "train", "--cache", cache, "--out", tmp_path / "new", "--mode", "both")
-
-
-def test_train_nproc_per_node_launches_torchrun(cache, tmp_path):
-    out = tmp_path / "launched"
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
-    done = subprocess.run(
-        [sys.executable, "-m", "cli", "train", "--cache", str(cache), "--out", str(out), "--preset", "tiny", "--mode", "camera",
-         "--epochs", "1", "--batch-size", "1", "--effective-batch", "2", "--workers", "0", "--limit-train", "2",
-         "--limit-val", "2", "--input-scale", "0.2", "--max-steps", "1", "--nproc-per-node", "2"],
-        env=env, capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert "2 process(es)" in done.stdout and "batch 1 x 2 x 1 accumulation = 2" in done.stdout
-    assert done.stdout.count("done: 1 steps") == 1  # rank 0 alone reports
-    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    assert [r["kind"] for r in rows] == ["train", "val"]
 
 
 def test_image_weights_auto_offline_refused_before_anything_is_written(cache, tmp_path, monkeypatch):

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -32,8 +33,8 @@ def cache(train_cache) -> Path:
 
 
 def _config(cache: Path, out: Path, **kw) -> TrainConfig:
-    """test_train's tiny camera run on 6 training samples: 3 steps of 2 micro-steps per epoch."""
-    return tiny_run_config(cache, out, **{"limit_train": 6, **kw})
+    """test_train's tiny camera run: 4 training samples, 2 epochs of 2 steps of 2 micro-steps."""
+    return tiny_run_config(cache, out, **kw)
 
 
 def _state(path: Path) -> dict[str, torch.Tensor]:
@@ -71,7 +72,7 @@ def _step_samples(records: dict, micro_per_step: int) -> dict[tuple[int, int], l
 
 def _cli(cache: Path, out: Path, **options) -> list[str]:
     args = {"--cache": cache, "--out": out, "--preset": "tiny", "--mode": "fusion", "--epochs": 2, "--batch-size": 1,
-            "--effective-batch": 2, "--workers": 1, "--limit-train": 6, "--limit-val": 2, "--input-scale": 0.2,
+            "--effective-batch": 2, "--workers": 1, "--limit-train": 4, "--limit-val": 2, "--input-scale": 0.2,
             "--seed": 3, "--checkpoint-every": 0, **options}
     return [sys.executable, "-m", "cli", "train", *[str(x) for kv in args.items() for x in kv]]
 
@@ -105,34 +106,45 @@ def _worker_pid(tag: str, rank: int) -> int:
 # --------------------------------------------------------------------------- non-finite steps
 
 
-def test_non_finite_steps_never_reach_the_weights(cache, tmp_path, one_thread):
+@pytest.fixture(scope="module")
+def one_step_run(cache, tmp_path_factory) -> Path:
+    """The run folder of the tiny camera run stopped after its first optimiser step."""
+    out = tmp_path_factory.mktemp("one_step") / "run"
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        train(_config(cache, out, max_steps=1))
+    finally:
+        torch.set_num_threads(threads)
+    return out
+
+
+def test_non_finite_steps_never_reach_the_weights(cache, tmp_path, one_thread, one_step_run):
     """A NaN loss in one micro-step and an inf in one gradient: both optimiser steps are
     skipped, and the weights equal a run in which those two steps never happened."""
-    run = _config(cache, tmp_path / "faulty", epochs=2)  # 3 steps of 2 micro-steps per epoch
-    undo = faults.install({"nan_loss": [[0, 0, 2]], "inf_grad": [[0, 1, 3]]})  # epoch 0 step 2, epoch 1 step 2
+    run = _config(cache, tmp_path / "faulty", epochs=2)  # 2 steps of 2 micro-steps per epoch
+    undo = faults.install({"nan_loss": [[0, 0, 2]], "inf_grad": [[0, 1, 1]]})  # epoch 0 step 2, epoch 1 step 1
     try:
         result = train(run)
     finally:
         undo()
-    assert result["skipped_steps"] == 2 and result["step"] == 4
+    assert result["skipped_steps"] == 2 and result["step"] == 2
     skipped = _rows(tmp_path / "faulty", "skipped")
-    assert [(r["epoch"], r["micro"]) for r in skipped] == [(0, 3), (1, 3)]
-    assert [r["step"] for r in _rows(tmp_path / "faulty", "train")] == [1, 2, 3, 4]
+    assert [(r["epoch"], r["micro"]) for r in skipped] == [(0, 3), (1, 1)]
+    assert [r["step"] for r in _rows(tmp_path / "faulty", "train")] == [1, 2]
 
-    # the reference: stop before each faulty step, move the data position past it, resume
+    # the reference: stop before the faulty steps, move the data position past them, resume
     ref = tmp_path / "reference"
-    train(_config(cache, ref, epochs=2, max_steps=1))
-    _skip_samples_in_checkpoint(ref / "last.pt", 2, 6)
-    train(_config(cache, ref, epochs=2, max_steps=3))
-    _skip_samples_in_checkpoint(ref / "last.pt", 2, 6)
-    assert train(_config(cache, ref, epochs=2))["step"] == 4
+    shutil.copytree(one_step_run, ref)
+    _skip_samples_in_checkpoint(ref / "last.pt", 4, 4)
+    assert train(_config(cache, ref, epochs=2))["step"] == 2
     _assert_same_state(tmp_path / "faulty" / "last.pt", ref / "last.pt")
     lrs = lambda run: [r["lr"] for r in _rows(run, "train")]  # noqa: E731
     assert lrs(tmp_path / "faulty") == lrs(ref)  # the schedule moved on only with good steps
 
 
-def test_consecutive_non_finite_steps_stop_the_run_with_a_good_last_checkpoint(cache, tmp_path, one_thread):
-    every_loss_from_step_2 = [[0, e, m] for e in range(2) for m in range(6) if (e, m) >= (0, 2)]
+def test_consecutive_non_finite_steps_stop_the_run_with_a_good_last_checkpoint(cache, tmp_path, one_thread, one_step_run):
+    every_loss_from_step_2 = [[0, e, m] for e in range(2) for m in range(4) if (e, m) >= (0, 2)]
     undo = faults.install({"nan_loss": every_loss_from_step_2})
     try:
         with pytest.raises(NonFiniteTrainingError, match="3 optimiser steps in a row had a non-finite loss"):
@@ -140,8 +152,7 @@ def test_consecutive_non_finite_steps_stop_the_run_with_a_good_last_checkpoint(c
     finally:
         undo()
     assert [r["in_a_row"] for r in _rows(tmp_path / "diverged", "skipped")] == [1, 2, 3]
-    train(_config(cache, tmp_path / "one_step", max_steps=1))
-    _assert_same_state(tmp_path / "diverged" / "last.pt", tmp_path / "one_step" / "last.pt")
+    _assert_same_state(tmp_path / "diverged" / "last.pt", one_step_run / "last.pt")
     assert all(torch.isfinite(t).all() for t in _state(tmp_path / "diverged" / "last.pt").values() if t.is_floating_point())
 
 
@@ -150,7 +161,7 @@ def test_non_finite_steps_under_ddp_every_rank_skips(cache, tmp_path):
     only rank 0 sees an inf gradient. Every rank skips both; the weights equal a 2-rank run
     in which those steps never happened."""
     common = {"--mode": "camera", "--epochs": 4, "--effective-batch": 4, "--workers": 0, "--checkpoint-every": 30,
-              "--nproc-per-node": 2}  # 6 samples / (2 ranks x 1 x 2 accumulation): 1 step per epoch
+              "--nproc-per-node": 2}  # 4 samples / (2 ranks x 1 x 2 accumulation): 1 step per epoch
     spec = {"nan_loss": [[1, 1, 0]], "inf_grad": [[0, 2, 1]]}
     faulty, ref = tmp_path / "faulty", tmp_path / "reference"
     done = subprocess.run(_cli(cache, faulty, **common), env=faults.subprocess_env(tmp_path, ROOT, spec),
@@ -175,25 +186,25 @@ def test_kill_9_mid_epoch_then_the_same_command_continues_exactly(cache, tmp_pat
     """One process, a loader worker process, fusion (PTv3's order shuffles draw random
     numbers): kill -9 one step into epoch 2, run the same command again."""
     straight = train(_config(cache, tmp_path / "straight", mode="fusion", workers=1, checkpoint_every=0))
-    assert straight["step"] == 6
+    assert straight["step"] == 4
     run = tmp_path / "killed"
     command = _cli(cache, run)
     env = faults.subprocess_env(tmp_path, ROOT)
     process = subprocess.Popen(command, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        _wait_for_step(run, 4, process)
+        _wait_for_step(run, 3, process)
         process.send_signal(signal.SIGKILL)
     finally:
         process.wait(timeout=60)
     assert process.returncode == -signal.SIGKILL
     killed_at = max(r["step"] for r in _rows(run, "train"))
-    assert 4 <= killed_at < 6
+    assert 3 <= killed_at < 4
     done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=TIMEOUT)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "resuming" in done.stdout
     _assert_same_state(tmp_path / "straight" / "last.pt", run / "last.pt")
     train_rows = _rows(run, "train")
-    assert [r["step"] for r in train_rows] == [1, 2, 3, 4, 5, 6]  # no duplicate rows of the redone steps
+    assert [r["step"] for r in train_rows] == [1, 2, 3, 4]  # no duplicate rows of the redone steps
     assert [r["total"] for r in train_rows] == [r["total"] for r in _rows(tmp_path / "straight", "train")]
     assert [r["epoch"] for r in _rows(run, "val")] == [1, 2]
     assert len(_rows(run, "resume")) == 1
@@ -202,11 +213,28 @@ def test_kill_9_mid_epoch_then_the_same_command_continues_exactly(cache, tmp_pat
 
     events = EventAccumulator(str(run / "tensorboard"))
     events.Reload()
-    assert [e.step for e in events.Scalars("train/total")] == [1, 2, 3, 4, 5, 6]
+    assert [e.step for e in events.Scalars("train/total")] == [1, 2, 3, 4]
     # a finished run: the same settings again do nothing more
-    again = train(_config(cache, run, mode="fusion", workers=1, checkpoint_every=0))
-    assert again["step"] == 6 and [r["step"] for r in _rows(run, "train")] == [1, 2, 3, 4, 5, 6]
+    same = dict(mode="fusion", workers=1, checkpoint_every=0)
+    again = train(_config(cache, run, **same))
+    assert again["step"] == 4 and [r["step"] for r in _rows(run, "train")] == [1, 2, 3, 4]
     _assert_same_state(tmp_path / "straight" / "last.pt", run / "last.pt")
+    # what a run folder holds: a row per step with the loss parts, the warm-up, val per epoch
+    rows = _rows(tmp_path / "straight", "train")
+    assert {"total", "bce", "dice", "aux_bce", "lr", "grad_norm", "samples_per_s", "data_wait_s", "step_s"} <= set(rows[0])
+    assert rows[0]["lr"] == pytest.approx(3e-4 * 0.5)  # warm-up: 2 steps per epoch
+    assert [r["epoch"] for r in _rows(tmp_path / "straight", "val")] == [1, 2]
+    assert (tmp_path / "straight" / "curves.png").stat().st_size > 1000 and (tmp_path / "straight" / "best.pt").exists()
+    # --resume: refusals before anything is written
+    with pytest.raises(Car1InputError, match="holds a run already"):
+        train(_config(cache, run, **same, resume="never"))
+    with pytest.raises(Car1InputError, match=r"holds a run already with other settings \(epochs 2 there, 3 here\)"):
+        train(_config(cache, run, **{**same, "epochs": 3}))
+    with pytest.raises(Car1InputError, match="mode 'fusion' there, 'camera' here"):
+        train(_config(cache, run, **{**same, "mode": "camera"}))
+    with pytest.raises(Car1InputError, match="--resume require: no checkpoint"):
+        train(_config(cache, tmp_path / "new", resume="require"))
+    assert not (tmp_path / "new").exists()
 
 
 DDP = {"--nproc-per-node": 2, "--workers": 0}  # in-process loading: the loader-worker case is tested above
@@ -222,13 +250,18 @@ def ddp_straight(cache, tmp_path_factory):
     done = subprocess.run(_cli(cache, tmp / "run", **DDP), env=faults.subprocess_env(tmp, ROOT, spec),
                           capture_output=True, text=True, timeout=TIMEOUT)
     assert done.returncode == 0, done.stderr[-3000:]
+    # car1 train --nproc-per-node 2 launched torchrun; rank 0 alone reports and writes
+    assert "2 process(es)" in done.stdout and "batch 1 x 2 x 1 accumulation = 2" in done.stdout
+    assert done.stdout.count("done: 4 steps") == 1
+    assert sorted(p.name for p in (tmp / "run").iterdir()) == ["best.pt", "config.json", "curves.png", "last.pt",
+                                                              "metrics.jsonl", "tensorboard"]
     return tmp / "run", faults.read_records(record)
 
 
 def test_ranks_draw_their_own_drop_path_masks_reproducibly(ddp_straight):
     _, records = ddp_straight
     positions = sorted({(e, m) for _, e, m in records})
-    assert len(positions) == 6  # 2 epochs x 3 micro-steps per rank
+    assert len(positions) == 4  # 2 epochs x 2 micro-steps per rank
     assert all(records[(r, e, m)]["drop_path_masks"] for r in (0, 1) for e, m in positions)
     differ = [(e, m) for e, m in positions if records[(0, e, m)]["drop_path_masks"] != records[(1, e, m)]["drop_path_masks"]]
     assert differ == positions  # every step: rank 0 and rank 1 drew different masks
@@ -248,16 +281,16 @@ def test_kill_9_one_rank_under_torchrun_restarts_and_continues_exactly(cache, tm
     process = subprocess.Popen(_cli(cache, run, **DDP, **{"--max-restarts": 1}), env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        _wait_for_step(run, 4, process)
+        _wait_for_step(run, 3, process)
         os.kill(_worker_pid(tag, 1), signal.SIGKILL)
         stdout, stderr = process.communicate(timeout=TIMEOUT)
     finally:
         process.kill()
     assert process.returncode == 0, stderr[-3000:]
     resumes = _rows(run, "resume")
-    assert len(resumes) == 1 and resumes[0]["restart"] == 1 and resumes[0]["step"] >= 3
+    assert len(resumes) == 1 and resumes[0]["restart"] == 1 and resumes[0]["step"] >= 2
     _assert_same_state(straight / "last.pt", run / "last.pt")
-    assert [r["step"] for r in _rows(run, "train")] == [1, 2, 3, 4, 5, 6]
+    assert [r["step"] for r in _rows(run, "train")] == [1, 2, 3, 4]
     assert [r["total"] for r in _rows(run, "train")] == [r["total"] for r in _rows(straight, "train")]
     records = faults.read_records(record)
     assert records.keys() == straight_records.keys()
@@ -292,27 +325,36 @@ def test_two_nodes_of_one_process_equal_one_node_of_two(cache, tmp_path, ddp_str
 
 def test_resume_on_two_processes_keeps_the_global_sample_order(cache, tmp_path, one_thread):
     """1 process x batch 1 x accumulation 2 stopped after step 1, resumed as 2 processes x
-    batch 1: every later optimiser step trains on the samples the 1-process run used."""
-    record = tmp_path / "record_straight"
-    record.mkdir()
-    undo = faults.install({"record": str(record)})
+    batch 1: every optimiser step trains on the samples of the one-replica shuffled order
+    (DistributedSampler, seed, epoch), 2 consecutive positions per step, whoever runs it."""
+    from torch.utils.data import DistributedSampler
+
+    from car1_data.dataset import Car1Dataset
+
+    dataset = Car1Dataset(cache / "train.zarr", sample_indices=range(4))
+    expected = {}
+    for epoch in range(2):
+        order = DistributedSampler(dataset, num_replicas=1, rank=0, shuffle=True, seed=3, drop_last=True)
+        order.set_epoch(epoch)
+        positions = list(order)
+        for step in range(2):
+            expected[(epoch, step)] = sorted(dataset.token(i) for i in positions[2 * step:2 * step + 2])
+    run, first, resumed = tmp_path / "run", tmp_path / "record_first", tmp_path / "record_resumed"
+    first.mkdir()
+    resumed.mkdir()
+    undo = faults.install({"record": str(first)})
     try:
-        train(_config(cache, tmp_path / "straight"))
+        train(_config(cache, run, max_steps=1))
     finally:
         undo()
-    straight = _step_samples(faults.read_records(record), 2)
-    run = tmp_path / "run"
-    train(_config(cache, run, max_steps=1))
-    record = tmp_path / "record_resumed"
-    record.mkdir()
-    env = faults.subprocess_env(tmp_path, ROOT, {"record": str(record)})
+    env = faults.subprocess_env(tmp_path, ROOT, {"record": str(resumed)})
     done = subprocess.run(_cli(cache, run, **{"--mode": "camera", "--workers": 0, "--nproc-per-node": 2}), env=env,
                           capture_output=True, text=True, timeout=TIMEOUT)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "batch 1 x 2 x 1 accumulation = 2" in done.stdout and "resuming" in done.stdout
-    resumed = _step_samples(faults.read_records(record), 1)
-    assert resumed == {k: v for k, v in straight.items() if k != (0, 0)}  # step 1 was done by the 1-process run
-    assert [r["step"] for r in _rows(run, "train")] == [1, 2, 3, 4, 5, 6]
+    trained = {**_step_samples(faults.read_records(first), 2), **_step_samples(faults.read_records(resumed), 1)}
+    assert trained == expected
+    assert [r["step"] for r in _rows(run, "train")] == [1, 2, 3, 4]
     # a split of the effective batch that does not divide it is refused
     with pytest.raises(Car1InputError, match="--effective-batch 2 is not a multiple of --batch-size 3"):
         train(_config(cache, run, batch_size=3))
