@@ -12,6 +12,8 @@ import hashlib
 import json
 import math
 import os
+import shutil
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -104,15 +106,19 @@ class MetricsLog:
     """
 
     def __init__(self, out: Path, keep_rows: int, purge_step: int | None) -> None:
+        """``purge_step`` None: a fresh run (whatever an earlier attempt left is dropped)."""
         self.path = out / "metrics.jsonl"
         kept = self.path.read_text().splitlines(keepends=True)[:keep_rows] if keep_rows and self.path.exists() else []
-        if len(kept) < keep_rows:
-            raise Car1InputError(f"{self.path}: has {len(kept)} rows, its checkpoint saw {keep_rows}; the run folder was changed")
+        if len(kept) < keep_rows:  # removed or cut by hand: the run goes on, its history is shorter
+            print(f"car1 train: warning: {self.path} has {len(kept)} of the {keep_rows} rows its checkpoint saw",
+                  file=sys.stderr)
         tmp = self.path.with_name(".metrics.jsonl.tmp")
         tmp.write_text("".join(kept))
         os.replace(tmp, self.path)
         self.rows = len(kept)
         self._file = open(self.path, "a")
+        if purge_step is None:
+            shutil.rmtree(out / "tensorboard", ignore_errors=True)
         self._tensorboard = _tensorboard_writer(out / "tensorboard", purge_step)
 
     def write(self, row: dict[str, Any]) -> None:
