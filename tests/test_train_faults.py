@@ -33,8 +33,9 @@ def cache(train_cache) -> Path:
 
 
 def _config(cache: Path, out: Path, **kw) -> TrainConfig:
-    """test_train's tiny camera run: 4 training samples, 2 epochs of 2 steps of 2 micro-steps."""
-    return tiny_run_config(cache, out, **kw)
+    """test_train's tiny run in radar mode (PTv3's order shuffles and DropPath draw random
+    numbers; the cheapest mode): 4 training samples, 2 epochs of 2 steps of 2 micro-steps."""
+    return tiny_run_config(cache, out, **{"mode": "radar", **kw})
 
 
 def _state(path: Path) -> dict[str, torch.Tensor]:
@@ -71,7 +72,7 @@ def _step_samples(records: dict, micro_per_step: int) -> dict[tuple[int, int], l
 
 
 def _cli(cache: Path, out: Path, **options) -> list[str]:
-    args = {"--cache": cache, "--out": out, "--preset": "tiny", "--mode": "fusion", "--epochs": 2, "--batch-size": 1,
+    args = {"--cache": cache, "--out": out, "--preset": "tiny", "--mode": "radar", "--epochs": 2, "--batch-size": 1,
             "--effective-batch": 2, "--workers": 1, "--limit-train": 4, "--limit-val": 2, "--input-scale": 0.2,
             "--seed": 3, "--checkpoint-every": 0, **options}
     return [sys.executable, "-m", "cli", "train", *[str(x) for kv in args.items() for x in kv]]
@@ -108,7 +109,7 @@ def _worker_pid(tag: str, rank: int) -> int:
 
 @pytest.fixture(scope="module")
 def one_step_run(cache, tmp_path_factory) -> Path:
-    """The run folder of the tiny camera run stopped after its first optimiser step."""
+    """The run folder of the tiny radar run stopped after its first optimiser step."""
     out = tmp_path_factory.mktemp("one_step") / "run"
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -160,7 +161,7 @@ def test_non_finite_steps_under_ddp_every_rank_skips(cache, tmp_path):
     """2 gloo ranks: rank 1's loss is NaN in a micro-step inside no_sync (step 2); at step 3
     only rank 0 sees an inf gradient. Every rank skips both; the weights equal a 2-rank run
     in which those steps never happened."""
-    common = {"--mode": "camera", "--epochs": 4, "--effective-batch": 4, "--workers": 0, "--checkpoint-every": 30,
+    common = {"--epochs": 4, "--effective-batch": 4, "--workers": 0, "--checkpoint-every": 30,
               "--nproc-per-node": 2}  # 4 samples / (2 ranks x 1 x 2 accumulation): 1 step per epoch
     spec = {"nan_loss": [[1, 1, 0]], "inf_grad": [[0, 2, 1]]}
     faulty, ref = tmp_path / "faulty", tmp_path / "reference"
@@ -183,9 +184,9 @@ def test_non_finite_steps_under_ddp_every_rank_skips(cache, tmp_path):
 
 
 def test_kill_9_mid_epoch_then_the_same_command_continues_exactly(cache, tmp_path, one_thread):
-    """One process, a loader worker process, fusion (PTv3's order shuffles draw random
-    numbers): kill -9 one step into epoch 2, run the same command again."""
-    straight = train(_config(cache, tmp_path / "straight", mode="fusion", workers=1, checkpoint_every=0))
+    """One process, a loader worker process, PTv3's order shuffles drawing random numbers:
+    kill -9 one step into epoch 2, run the same command again."""
+    straight = train(_config(cache, tmp_path / "straight", workers=1, checkpoint_every=0))
     assert straight["step"] == 4
     run = tmp_path / "killed"
     command = _cli(cache, run)
@@ -215,7 +216,7 @@ def test_kill_9_mid_epoch_then_the_same_command_continues_exactly(cache, tmp_pat
     events.Reload()
     assert [e.step for e in events.Scalars("train/total")] == [1, 2, 3, 4]
     # a finished run: the same settings again do nothing more
-    same = dict(mode="fusion", workers=1, checkpoint_every=0)
+    same = dict(workers=1, checkpoint_every=0)
     again = train(_config(cache, run, **same))
     assert again["step"] == 4 and [r["step"] for r in _rows(run, "train")] == [1, 2, 3, 4]
     _assert_same_state(tmp_path / "straight" / "last.pt", run / "last.pt")
@@ -230,7 +231,7 @@ def test_kill_9_mid_epoch_then_the_same_command_continues_exactly(cache, tmp_pat
         train(_config(cache, run, **same, resume="never"))
     with pytest.raises(Car1InputError, match=r"holds a run already with other settings \(epochs 2 there, 3 here\)"):
         train(_config(cache, run, **{**same, "epochs": 3}))
-    with pytest.raises(Car1InputError, match="mode 'fusion' there, 'camera' here"):
+    with pytest.raises(Car1InputError, match="mode 'radar' there, 'camera' here"):
         train(_config(cache, run, **{**same, "mode": "camera"}))
     with pytest.raises(Car1InputError, match="--resume require: no checkpoint"):
         train(_config(cache, tmp_path / "new", resume="require"))
@@ -348,7 +349,7 @@ def test_resume_on_two_processes_keeps_the_global_sample_order(cache, tmp_path, 
     finally:
         undo()
     env = faults.subprocess_env(tmp_path, ROOT, {"record": str(resumed)})
-    done = subprocess.run(_cli(cache, run, **{"--mode": "camera", "--workers": 0, "--nproc-per-node": 2}), env=env,
+    done = subprocess.run(_cli(cache, run, **{"--workers": 0, "--nproc-per-node": 2}), env=env,
                           capture_output=True, text=True, timeout=TIMEOUT)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "batch 1 x 2 x 1 accumulation = 2" in done.stdout and "resuming" in done.stdout
