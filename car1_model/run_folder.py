@@ -59,8 +59,6 @@ def checkpoint_to_resume(out: Path, resume: str, identity: dict[str, Any]) -> di
     fresh in a folder without one; ``never``: refuse a folder that holds a run; ``require``:
     refuse a folder without one. A run of other settings is refused, naming what differs."""
     last = out / "last.pt"
-    if resume not in ("auto", "never", "require"):
-        raise Car1InputError(f"--resume {resume}: choose one of auto, never, require")
     if not last.is_file():
         if resume == "require":
             raise Car1InputError(f"--resume require: no checkpoint {last}; start with --resume auto")

@@ -401,9 +401,12 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
                 epoch_ends = micro_done == micro_per_epoch
                 due = master and (time.monotonic() - last_save >= 60 * cfg.checkpoint_every)
-                # the step's one host sync: every rank learns whether any rank saw a non-finite value
+                # host syncs at the step's end only: every rank learns whether any rank saw a
+                # non-finite value (and whether rank 0 wants a checkpoint); rank 0 reads the values it logs
                 bad, save_now = agree_any([~(finite & torch.isfinite(grad_norm)), due], device, distributed)
-                values = dict(zip(parts, torch.stack(list(parts.values())).tolist())) if master else {}
+                if master:
+                    logged = {**parts, "grad_norm": grad_norm.detach().float()}
+                    values = dict(zip(logged, torch.stack(list(logged.values())).tolist()))
                 now = time.perf_counter()
                 if bad:  # no optimiser or scheduler update: the weights stay the last good ones
                     optimizer.zero_grad(set_to_none=True)
@@ -411,7 +414,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                     skipped, bad_in_a_row = skipped + 1, bad_in_a_row + 1
                     if master:
                         log.write({"kind": "skipped", "step": step, "epoch": epoch, "micro": micro, **values,
-                                   "grad_norm": float(grad_norm), "skipped_steps": skipped, "in_a_row": bad_in_a_row})
+                                   "skipped_steps": skipped, "in_a_row": bad_in_a_row})
                         tqdm.write(f"step {step + 1}: non-finite loss or gradient, step skipped ({bad_in_a_row} in a row, "
                                    f"{skipped} in all)")
                     if bad_in_a_row >= cfg.max_bad_steps:
@@ -427,7 +430,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                     step, bad_in_a_row = step + 1, 0
                     if master:
                         row = {"kind": "train", "step": step, "epoch": epoch, "lr": lr, **values,
-                               "grad_norm": float(grad_norm), "samples_per_s": samples / max(now - t_step, 1e-9),
+                               "samples_per_s": samples / max(now - t_step, 1e-9),
                                "data_wait_s": waited, "step_s": now - t_step}
                         if device_type == "cuda":
                             row["peak_memory_gib"] = torch.cuda.max_memory_allocated(device) / 2**30

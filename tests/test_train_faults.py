@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from car1_data.errors import Car1InputError
-from car1_model.train import NonFiniteTrainingError, TrainConfig, train
+from car1_model.train import TrainConfig, train
 from tests import faults
 from tests.test_train import _config as tiny_run_config
 
@@ -146,12 +146,19 @@ def test_non_finite_steps_never_reach_the_weights(cache, tmp_path, one_thread, o
 
 def test_consecutive_non_finite_steps_stop_the_run_with_a_good_last_checkpoint(cache, tmp_path, one_thread, one_step_run):
     every_loss_from_step_2 = [[0, e, m] for e in range(2) for m in range(4) if (e, m) >= (0, 2)]
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
     undo = faults.install({"nan_loss": every_loss_from_step_2})
-    try:
-        with pytest.raises(NonFiniteTrainingError, match="3 optimiser steps in a row had a non-finite loss"):
-            train(_config(cache, tmp_path / "diverged", max_bad_steps=3, checkpoint_every=0))
+    try:  # car1 train, in this process: the run stops with one error line and exit code 1
+        command = _cli(cache, tmp_path / "diverged", **{"--workers": 0, "--max-bad-steps": 3})[3:]
+        result = CliRunner().invoke(app, command)
     finally:
         undo()
+    assert result.exit_code == 1, result.output
+    errors = [line for line in result.output.splitlines() if line.startswith("car1: error:")]
+    assert len(errors) == 1 and "3 optimiser steps in a row had a non-finite loss" in errors[0], result.output
     assert [r["in_a_row"] for r in _rows(tmp_path / "diverged", "skipped")] == [1, 2, 3]
     _assert_same_state(tmp_path / "diverged" / "last.pt", one_step_run / "last.pt")
     assert all(torch.isfinite(t).all() for t in _state(tmp_path / "diverged" / "last.pt").values() if t.is_floating_point())
