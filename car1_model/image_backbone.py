@@ -3,7 +3,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import timm
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -45,6 +44,8 @@ def create_backbone(cfg: ImageBackboneConfig) -> nn.Module:
         path = Path(weights)
         if not path.is_file():
             raise Car1InputError(f"image backbone weight file {str(path)!r} not found (or use 'none')")
+    import timm  # here, not at the top: radar-only processes never pay its ~4 s import
+
     model = timm.create_model(cfg.name, pretrained=False, features_only=True, out_indices=tuple(cfg.out_indices))
     strides = tuple(model.feature_info.reduction())
     if strides != EXPECTED_STRIDES:

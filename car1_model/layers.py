@@ -37,3 +37,26 @@ class SqueezeExcitation(nn.Module):
         scale = x.mean(dim=(2, 3), keepdim=True)
         scale = torch.sigmoid(self.expand(torch.relu(self.reduce(scale))))
         return x * scale
+
+
+class DropPath(nn.Module):
+    """Stochastic depth on a residual branch: each row of the first axis (a sample, or in PTv3
+    a point) keeps the branch with probability 1 - ``rate``, scaled by 1 / (1 - rate) so the
+    expectation is unchanged. An identity in eval mode. (Our own: importing timm's costs every
+    radar-only process ~4 s of timm + torchvision import.)"""
+
+    def __init__(self, rate: float) -> None:
+        super().__init__()
+        if not 0.0 <= rate < 1.0:
+            raise ValueError(f"DropPath rate must be in [0, 1), got {rate}")
+        self.rate = rate
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training or self.rate == 0.0:
+            return x
+        keep = 1.0 - self.rate
+        mask = x.new_empty((x.shape[0],) + (1,) * (x.dim() - 1)).bernoulli_(keep)
+        return x * mask.div_(keep)
+
+    def extra_repr(self) -> str:
+        return f"rate={self.rate}"

@@ -24,10 +24,10 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from timm.layers import DropPath
 from torch import nn
 
 from .config import PTv3Config
+from .layers import DropPath
 
 ORDER_NAMES = ("z", "z-trans", "hilbert", "hilbert-trans")
 

@@ -125,7 +125,7 @@ def install(spec: dict) -> Callable[[], None]:
     patch(torch.nn.utils, "clip_grad_norm_", clip_grad_norm_)
 
     if spec.get("drop_path"):
-        from timm.layers import DropPath
+        from car1_model.layers import DropPath
 
         tiny = config.PRESETS["tiny"]
         patch(config, "PRESETS", {**config.PRESETS, "tiny": {**tiny, "ptv3": {**tiny["ptv3"], "drop_path": spec["drop_path"]}}})
