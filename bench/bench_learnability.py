@@ -5,7 +5,7 @@ held-out val scenes, in fusion, camera-only and radar-only modes, against trivia
     .venv/bin/python -m bench.bench_learnability [--scenes 6 --samples 16 --epochs 8 --parallel 2]
 
 Camera-only well above the trivial predictors is the end-to-end proof that the camera
-geometry (intrinsics, A·K, cam_to_ego, lifting, labels) is right. Writes its section of
+geometry (intrinsics, A·K, cam_to_ref, lifting, labels) is right. Writes its section of
 docs/benchmarks.md and a PNG of the validation curves.
 """
 from __future__ import annotations
@@ -48,13 +48,13 @@ def trivial_baselines(train_store: Path, val_store: Path) -> dict[str, float]:
 
 def geometry_probe(cache: Path, input_scale: float, steps: int = 300) -> dict[str, float]:
     """Val IoU of a 3-layer conv on *raw image colours* lifted into BEV by the model's own
-    lifting with the loader's matrices (A, K, cam_to_ego): right geometry, and the same with
+    lifting with the loader's matrices (A, K, cam_to_ref): right geometry, and the same with
     each image lifted through another camera's extrinsics. No learned image features: what it
     finds, the geometry put there."""
     import torch
 
     from car1_data.conventions import GRID_256
-    from car1_model.geometry import ego_to_pixel_matrices, voxel_centres
+    from car1_model.geometry import ref_to_pixel_matrices, voxel_centres
     from car1_model.image_backbone import normalise_images
     from car1_model.train import build_loader
     from car1_model.view_transform import lift_to_voxels
@@ -69,9 +69,9 @@ def geometry_probe(cache: Path, input_scale: float, steps: int = 300) -> dict[st
         for batch in loader:
             images = normalise_images(batch["images"][0])
             colours = torch.nn.functional.avg_pool2d(images, 4).unsqueeze(0)
-            cam_to_ego = batch["cam_to_ego"][:, [1, 2, 3, 4, 5, 0]] if wrong else batch["cam_to_ego"]
-            ego_to_cam, pixel = ego_to_pixel_matrices(batch["intrinsics"], batch["image_transform"], cam_to_ego)
-            volume = lift_to_voxels(colours, voxels, ego_to_cam, pixel, tuple(images.shape[-2:]), (1.0, 60.0))
+            cam_to_ref = batch["cam_to_ref"][:, [1, 2, 3, 4, 5, 0]] if wrong else batch["cam_to_ref"]
+            ref_to_cam, pixel = ref_to_pixel_matrices(batch["intrinsics"], batch["image_transform"], cam_to_ref)
+            volume = lift_to_voxels(colours, voxels, ref_to_cam, pixel, tuple(images.shape[-2:]), (1.0, 60.0))
             xs.append(volume.view(3 * z_bins, GRID_256.size, GRID_256.size))
             ys.append(batch["target_256"][0])
             vs.append(batch["valid_256"][0])
@@ -192,7 +192,7 @@ def main() -> None:
         + "\n".join(rows)
         + "\n\nIoU summed over the val split, threshold 0.5, batch size 1. The mean-occupancy threshold is chosen on val "
         "(an optimistic baseline). The geometry probe lifts the network-input images themselves (ImageNet-normalised "
-        "colours, 4x4 average-pooled) with the model's `lift_to_voxels` and the loader's A, K and cam_to_ego into the "
+        "colours, 4x4 average-pooled) with the model's `lift_to_voxels` and the loader's A, K and cam_to_ref into the "
         "256 grid x 8 height bins, then fits a 3-layer 3x3 conv for 300 Adam steps on the train scenes (BCE, "
         "pos_weight 5) and is scored on the val scenes at the 256 grid; the second row lifts each image through "
         "another camera's extrinsics. Curves: each run's `curves.png` under the work folder."

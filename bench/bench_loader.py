@@ -121,7 +121,7 @@ class DevkitOnTheFlyDataset(torch.utils.data.Dataset):
             visibility.append(int(ann["visibility_token"]))
             vehicle.append(box.name.startswith("vehicle."))
         out = {"images": images, "intrinsics": intrinsics.astype(np.float32), "image_transform": transforms.astype(np.float32),
-               "cam_to_ego": np.zeros((6, 4, 4), np.float32), "bev_transform": M.astype(np.float32),
+               "cam_to_ref": np.zeros((6, 4, 4), np.float32), "bev_transform": M.astype(np.float32),
                "radar_points": radar_points, "radar_features": np.zeros((len(radar_points), 42), np.float32),
                "token": sample["token"]}
         moved = transform_footprints(np.asarray(footprints).reshape(-1, 4, 2), M)

@@ -28,7 +28,6 @@ from bench.report import machine_line, write_section
 from car1_data.conventions import (
     CAMERA_ORDER,
     MIN_TARGET_VISIBILITY,
-    RADAR_FEATURE_NAMES,
     RADAR_ORDER,
     RADAR_POINT_COLUMNS,
     VEHICLE_CATEGORY_PREFIX,
@@ -62,17 +61,6 @@ def _transform(rotation, translation) -> np.ndarray:
     return T
 
 
-def _baseline_features(points: np.ndarray) -> np.ndarray:
-    col = {n: k for k, n in enumerate(RADAR_POINT_COLUMNS)}
-    eye = lambda n, v: np.eye(n, dtype=np.float32)[np.clip(v.astype(int), 0, n - 1)]  # noqa: E731
-    pdh0 = points[:, col["pdh0"]].astype(int)
-    return np.concatenate([
-        points[:, [col["rcs"], col["vx_comp"], col["vy_comp"], col["dt"]]],
-        eye(8, points[:, col["dyn_prop"]]), eye(5, points[:, col["ambig_state"]]), eye(18, points[:, col["invalid_state"]]),
-        (pdh0[:, None] > np.arange(7)[None, :]).astype(np.float32),
-    ], axis=1).astype(np.float32)
-
-
 def devkit_sample(nusc, sample: dict, sweeps: int, categories: list[str], scenes: list[str], caps: dict) -> dict:
     from matplotlib.path import Path as PolygonPath
     from nuscenes.utils.data_classes import RadarPointCloud
@@ -91,7 +79,7 @@ def devkit_sample(nusc, sample: dict, sweeps: int, categories: list[str], scenes
     row["sample/valid"] = 1
 
     jpeg = np.zeros((6, caps["jpeg"]), np.uint8)
-    sizes, intr, cam_to_ego, stamps = [], [], [], []
+    sizes, intr, cam_to_ref, stamps = [], [], [], []
     sx, sy = IMAGE_SIZE[0] / 1600, IMAGE_SIZE[1] / 900
     S = np.array([[sx, 0, (sx - 1) / 2], [0, sy, (sy - 1) / 2], [0, 0, 1]])
     for k, channel in enumerate(CAMERA_ORDER):
@@ -104,11 +92,11 @@ def devkit_sample(nusc, sample: dict, sweeps: int, categories: list[str], scenes
         cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
         cam_ego = nusc.get("ego_pose", sd["ego_pose_token"])
         intr.append(S @ np.array(cs["camera_intrinsic"]))
-        cam_to_ego.append(global_to_ego @ _transform(cam_ego["rotation"], cam_ego["translation"])
+        cam_to_ref.append(global_to_ego @ _transform(cam_ego["rotation"], cam_ego["translation"])
                           @ _transform(cs["rotation"], cs["translation"]))
         stamps.append(sd["timestamp"])
     row.update({"camera/jpeg": jpeg, "camera/jpeg_size": sizes, "camera/image_size": [IMAGE_SIZE] * 6,
-                "camera/intrinsics": np.stack(intr), "camera/cam_to_ego": np.stack(cam_to_ego), "camera/timestamp": stamps})
+                "camera/intrinsics": np.stack(intr), "camera/cam_to_ref": np.stack(cam_to_ref), "camera/timestamp": stamps})
 
     lidar_to_ego = _transform(lidar_cs["rotation"], lidar_cs["translation"])
     blocks, used = [], []
@@ -143,9 +131,7 @@ def devkit_sample(nusc, sample: dict, sweeps: int, categories: list[str], scenes
     points = np.concatenate(blocks)
     padded = np.zeros((caps["radar"], len(RADAR_POINT_COLUMNS)), np.float32)
     padded[: len(points)] = points
-    features = np.zeros((caps["radar"], len(RADAR_FEATURE_NAMES)), np.float32)
-    features[: len(points)] = _baseline_features(points)
-    row.update({"radar/points": padded, "radar/features": features, "radar/count": len(points), "radar/sweeps": used})
+    row.update({"radar/points": padded, "radar/count": len(points), "radar/sweeps": used})
 
     boxes = []
     for token in sample["anns"]:

@@ -15,7 +15,7 @@ BEV augmentation (per sample): one 4x4 matrix ``M`` acting on ref,
 ``M = translation · rotation_z · scale · flips``. It moves radar positions (``M``), radar
 velocities (the xy block of M's linear part: rotation, scale and flips, no translation),
 box footprints (targets re-rasterised from them with prepare's own rasteriser) and cameras
-(``cam_to_ego' = M · cam_to_ego``). A world transformed by ``M`` and seen by cameras moved by
+(``cam_to_ref' = M · cam_to_ref``). A world transformed by ``M`` and seen by cameras moved by
 ``M`` gives the very same images, so images need nothing from ``M``.
 """
 from __future__ import annotations
@@ -254,9 +254,9 @@ def transform_radar(points: np.ndarray, features: np.ndarray, M: np.ndarray) -> 
     return out_points.astype(np.float32), out_features.astype(np.float32)
 
 
-def transform_cameras(cam_to_ego: np.ndarray, M: np.ndarray) -> np.ndarray:
-    """(..., 4, 4) camera -> augmented ref: M · cam_to_ego."""
-    return M @ np.asarray(cam_to_ego, dtype=np.float64)
+def transform_cameras(cam_to_ref: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) camera -> augmented ref: M · cam_to_ref."""
+    return M @ np.asarray(cam_to_ref, dtype=np.float64)
 
 
 def bev_labels(footprints: np.ndarray, visibility: np.ndarray, is_vehicle: np.ndarray,

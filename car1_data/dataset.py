@@ -1,14 +1,13 @@
 """A torch Dataset over a prepared store: CaR1 training samples, augmented exactly.
 
 Memory: everything small (tokens, calibration, counts, box footprints, visibility, vehicle
-flags) is read once, when the dataset is made (shards decoded directly: zarr's per-chunk
-cost would take minutes on trainval), into a few flat numpy arrays
-(``StoreTables``): no per-sample Python objects, so forked DataLoader workers share those
-pages and never copy them (refcount writes touch only the few array headers). The zarr group
-itself is opened lazily in each process (a handle opened before a fork is not reused).
+flags) is read once, when the dataset is made, into a few flat numpy arrays
+(``car1_data.store.StoreTables``): no per-sample Python objects, so forked DataLoader workers
+share those pages and never copy them (refcount writes touch only the few array headers). The
+store's readers are made lazily in each process (nothing opened before a fork is reused).
 
 Per sample the store is read twice: the 6 JPEGs (one call, sliced to the longest) and the
-radar points (rows ``[:count]``; features are encoded from them, as prepare stored them);
+radar points (rows ``[:count]``; CaR1's features are encoded from the kept points);
 the stored label maps are read (2 more calls) only when the BEV transform is the identity,
 otherwise targets are re-rasterised from the footprints held in memory.
 
@@ -19,7 +18,6 @@ from __future__ import annotations
 
 import os
 import threading
-from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -50,216 +48,14 @@ from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, RADAR_POINT_
 from car1_data.errors import Car1InputError
 from car1_data.radar_accumulate import encode_radar_features
 from car1_data.radar_pcd import RadarFilter, radar_filter_by_name, radar_keep_mask
-from car1_data.store import decode_token, open_store
+from car1_data.store import ProcessReaders, StoreTables
 
 LABEL_GRIDS: tuple[BevGrid, ...] = (GRID_200, GRID_256)
 # "float32": ImageNet-normalised RGB, ready for the network; "uint8": RGB 0..255, 4x fewer
 # bytes to collate, pin and copy; the network normalises it on its device (CaR1.forward).
 IMAGE_DTYPES: tuple[str, ...] = ("float32", "uint8")
 _COLUMN = {name: k for k, name in enumerate(RADAR_POINT_COLUMNS)}
-
-
-def read_whole_array(store_path: str | Path, name: str, array: Any) -> np.ndarray:
-    """All of a store array, decoding its shards directly when they have the layout prepare
-    writes (sharded, one sample per inner chunk, bytes-zstd-crc32c, index at the end);
-    zarr otherwise. zarr-python spends ~0.5-1 ms per inner chunk, i.e. minutes for the
-    small arrays of a trainval store; this reads each shard file once and decodes its chunks
-    in a loop (checksums verified)."""
-    try:
-        return _read_shards(Path(store_path) / name, array)
-    except _LayoutNotHandled:
-        return np.asarray(array[:])
-
-
-class ShardRowReader:
-    """One sample (row) of a store array per call, read straight from its shard file: a
-    pread of the chunk, its CRC32C checked, zstd-decoded. zarr-python's async machinery costs
-    several ms per call; this is what the loader's per-sample reads need. Shard indexes are
-    cached per process. Arrays not in prepare's layout fall back to zarr."""
-
-    def __init__(self, store_path: str | Path, name: str, array: Any):
-        self.path = Path(store_path) / name
-        self.array = array
-        self.indexes: dict[int, np.ndarray] = {}
-        try:
-            _check_layout(array)
-            self.direct = True
-        except _LayoutNotHandled:
-            self.direct = False
-        meta = array.metadata
-        self.shape = tuple(meta.shape)
-        self.per_shard = tuple(meta.chunk_grid.chunk_shape)[0]
-        self.dtype = np.dtype(meta.dtype.to_native_dtype())
-        self.fill = meta.fill_value
-
-    def _file(self, shard: int) -> Path:
-        return self.path.joinpath("c", str(shard), *(["0"] * (len(self.shape) - 1)))
-
-    def _index(self, shard: int) -> np.ndarray:
-        import google_crc32c
-
-        index = self.indexes.get(shard)
-        if index is None:
-            file = self._file(shard)
-            try:
-                with open(file, "rb") as f:
-                    f.seek(-(16 * self.per_shard + 4), os.SEEK_END)
-                    raw = f.read()
-            except FileNotFoundError:
-                raise Car1InputError(f"{file}: shard file missing (store damaged); prepare the store again") from None
-            if google_crc32c.value(raw[:-4]) != int.from_bytes(raw[-4:], "little"):
-                raise Car1InputError(f"{file}: shard index checksum mismatch (corrupt store)")
-            index = self.indexes[shard] = np.frombuffer(raw[:-4], dtype="<u8").reshape(self.per_shard, 2)
-        return index
-
-    def row(self, row: int) -> np.ndarray:
-        if not self.direct:
-            return np.asarray(self.array[row])
-        import google_crc32c
-        from numcodecs import Zstd
-
-        shard, k = divmod(int(row), self.per_shard)
-        offset, nbytes = (int(v) for v in self._index(shard)[k])
-        if offset == 2**64 - 1:
-            return np.full(self.shape[1:], self.fill, dtype=self.dtype)
-        file = self._file(shard)
-        with open(file, "rb") as f:
-            chunk = os.pread(f.fileno(), nbytes, offset)
-        if google_crc32c.value(chunk[:-4]) != int.from_bytes(chunk[-4:], "little"):
-            raise Car1InputError(f"{file}: chunk {k} checksum mismatch (corrupt store)")
-        return np.frombuffer(Zstd().decode(chunk[:-4]), dtype=self.dtype.newbyteorder("<")).reshape(self.shape[1:])
-
-
-class _LayoutNotHandled(Exception):
-    pass
-
-
-def _check_layout(array: Any) -> None:
-    """Raise _LayoutNotHandled unless the array has the layout prepare writes."""
-    from zarr.codecs import BytesCodec, Crc32cCodec, ShardingCodec, ZstdCodec
-
-    meta = array.metadata
-    shape = tuple(meta.shape)
-    codecs = tuple(getattr(meta, "codecs", ()))
-    if len(codecs) != 1 or not isinstance(codecs[0], ShardingCodec) or not shape:
-        raise _LayoutNotHandled
-    sharding = codecs[0]
-    inner = tuple(type(c) for c in sharding.codecs)
-    shard_shape = tuple(meta.chunk_grid.chunk_shape)
-    if (inner != (BytesCodec, ZstdCodec, Crc32cCodec) or tuple(type(c) for c in sharding.index_codecs) != (BytesCodec, Crc32cCodec)
-            or sharding.index_location.value != "end" or tuple(sharding.chunk_shape) != (1, *shape[1:])
-            or shard_shape[1:] != shape[1:] or getattr(meta.chunk_key_encoding, "separator", None) != "/"
-            or np.dtype(meta.dtype.to_native_dtype()).byteorder == ">"):
-        raise _LayoutNotHandled
-
-
-def _read_shards(path: Path, array: Any) -> np.ndarray:
-    import google_crc32c
-    from numcodecs import Zstd
-
-    _check_layout(array)
-    meta = array.metadata
-    shape = tuple(meta.shape)
-    shard_shape = tuple(meta.chunk_grid.chunk_shape)
-    dtype = np.dtype(meta.dtype.to_native_dtype())
-    out = np.full(shape, meta.fill_value, dtype=dtype)
-    per_shard = shard_shape[0]
-    zstd = Zstd()
-    empty = np.uint64(2**64 - 1)
-    for shard in range(-(-shape[0] // per_shard)):
-        file = path.joinpath("c", str(shard), *(["0"] * (len(shape) - 1)))
-        if not file.exists():  # prepare writes every shard whole: a missing one is lost data
-            raise Car1InputError(f"{file}: shard file missing (store damaged); prepare the store again")
-        blob = file.read_bytes()
-        index_bytes = blob[-(16 * per_shard + 4):]
-        if google_crc32c.value(index_bytes[:-4]) != int.from_bytes(index_bytes[-4:], "little"):
-            raise Car1InputError(f"{file}: shard index checksum mismatch (corrupt store)")
-        index = np.frombuffer(index_bytes[:-4], dtype="<u8").reshape(per_shard, 2)
-        for k, (offset, nbytes) in enumerate(index):
-            row = shard * per_shard + k
-            if row >= shape[0] or offset == empty:
-                continue
-            chunk = blob[int(offset): int(offset) + int(nbytes)]
-            if google_crc32c.value(chunk[:-4]) != int.from_bytes(chunk[-4:], "little"):
-                raise Car1InputError(f"{file}: chunk {k} checksum mismatch (corrupt store)")
-            out[row] = np.frombuffer(zstd.decode(chunk[:-4]), dtype=dtype.newbyteorder("<")).reshape(shape[1:])
-    return out
-
-
 _PROCESS_STATE_LOCK = threading.Lock()
-
-
-class _ProcessState:
-    """What a process opens of a store: the zarr group, one ShardRowReader per array (their
-    shard indexes cached), and scratch buffers per thread (loader threads share the rest)."""
-
-    def __init__(self, store_path: str):
-        self.pid = os.getpid()
-        self.store_path = store_path
-        self.group = open_store(store_path)
-        self.readers: dict[str, ShardRowReader] = {}
-        self.lock = threading.Lock()
-        self.scratch = threading.local()
-
-    def reader(self, name: str) -> ShardRowReader:
-        reader = self.readers.get(name)
-        if reader is None:
-            with self.lock:
-                reader = self.readers.get(name)
-                if reader is None:
-                    reader = self.readers[name] = ShardRowReader(self.store_path, name, self.group[name])
-        return reader
-
-
-@dataclass(frozen=True)
-class StoreTables:
-    """The small per-sample arrays of a store, as flat numpy (indexed by store row).
-
-    Boxes are packed without padding: sample row r owns ``box_offsets[r]:box_offsets[r+1]``.
-    """
-
-    num_rows: int
-    valid_rows: np.ndarray  # int64 store rows with sample/valid == 1
-    tokens: np.ndarray  # (rows,) fixed-width bytes "S32"
-    intrinsics: np.ndarray  # (rows, 6, 3, 3) float64
-    cam_to_ego: np.ndarray  # (rows, 6, 4, 4) float64
-    image_size: np.ndarray  # (rows, 6, 2) int32 (w, h)
-    jpeg_size: np.ndarray  # (rows, 6) int32
-    radar_count: np.ndarray  # (rows,) int32
-    box_offsets: np.ndarray  # (rows + 1,) int64
-    footprints: np.ndarray  # (boxes, 4, 2) float32, as stored
-    visibility: np.ndarray  # (boxes,) uint8
-    is_vehicle: np.ndarray  # (boxes,) bool
-
-    @classmethod
-    def read(cls, group: Any, store_path: str | Path) -> "StoreTables":
-        def whole(name: str) -> np.ndarray:
-            return read_whole_array(store_path, name, group[name])
-
-        meta = group.attrs["car1"]
-        categories = list(meta["categories"])
-        vehicle_index = np.array([c in set(meta["vehicle_categories"]) for c in categories] + [False], dtype=bool)
-        box_count = whole("boxes/count").astype(np.int64)
-        keep = np.arange(group["boxes/footprint"].shape[1])[None, :] < box_count[:, None]  # drop padding rows
-        category = whole("boxes/category")[keep]
-        tokens = whole("sample/token").astype(np.uint8)
-        return cls(
-            num_rows=len(box_count),
-            valid_rows=np.flatnonzero(whole("sample/valid") == 1).astype(np.int64),
-            tokens=np.array([decode_token(t) for t in tokens], dtype="S32"),
-            intrinsics=whole("camera/intrinsics").astype(np.float64),
-            cam_to_ego=whole("camera/cam_to_ego").astype(np.float64),
-            image_size=whole("camera/image_size").astype(np.int32),
-            jpeg_size=whole("camera/jpeg_size").astype(np.int32),
-            radar_count=whole("radar/count").astype(np.int32),
-            box_offsets=np.concatenate([[0], np.cumsum(box_count)]).astype(np.int64),
-            footprints=whole("boxes/footprint").astype(np.float32)[keep],
-            visibility=whole("boxes/visibility").astype(np.uint8)[keep],
-            is_vehicle=vehicle_index[category],  # category -1 (padding) never survives `keep`
-        )
-
-    def nbytes(self) -> int:
-        return sum(getattr(self, f.name).nbytes for f in fields(self) if isinstance(getattr(self, f.name), np.ndarray))
 
 
 class Car1Dataset(Dataset):
@@ -307,7 +103,7 @@ class Car1Dataset(Dataset):
         self.max_radar_points = max_radar_points
         self.seed = int(seed)
         self.epoch = 0
-        self.tables = StoreTables.read(open_store(self.store_path), self.store_path)
+        self.tables = StoreTables.read(self.store_path)
         rows = self.tables.valid_rows
         if sample_indices is not None:
             positions = np.asarray(sample_indices, dtype=np.int64)
@@ -315,7 +111,7 @@ class Car1Dataset(Dataset):
                 raise Car1InputError(f"sample_indices: positions must be in 0..{len(rows) - 1} (the store's valid samples)")
             rows = rows[positions]
         self.rows = rows
-        self._process: _ProcessState | None = None
+        self._process: ProcessReaders | None = None
 
     # ------------------------------------------------------------------ plumbing
 
@@ -331,22 +127,22 @@ class Car1Dataset(Dataset):
         state["_process"] = None  # zarr handles, readers and scratch buffers never cross processes
         return state
 
-    def _state(self) -> "_ProcessState":
+    def _state(self) -> ProcessReaders:
         """This process's handles, made on first use (and again after a fork)."""
         state = self._process
         if state is None or state.pid != os.getpid():
             with _PROCESS_STATE_LOCK:  # loader threads may arrive together
                 state = self._process
                 if state is None or state.pid != os.getpid():
-                    state = self._process = _ProcessState(self.store_path)
+                    state = self._process = ProcessReaders(self.store_path)
         return state
 
     def _array(self, name: str) -> Any:
-        """A zarr array of the store, opened once per process (each open reads metadata: ~ms)."""
-        return self._state().reader(name).array
+        """A zarr array of the store (for tools; samples are read with ``_row``)."""
+        return self._state().reader(name).zarr_array()
 
     def _row(self, name: str, row: int) -> np.ndarray:
-        """One sample of a store array, read directly from its shard (see ShardRowReader)."""
+        """One sample of a store array, read directly from its shard (see store.ArrayReader)."""
         return self._state().reader(name).row(row)
 
     def _buffer(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
@@ -451,7 +247,7 @@ class Car1Dataset(Dataset):
             "images" if self.warp_images else "stored_images": images,
             "intrinsics": tables.intrinsics[row].astype(np.float32),
             "image_transform": transforms.astype(np.float32),
-            "cam_to_ego": transform_cameras(tables.cam_to_ego[row], M).astype(np.float32),
+            "cam_to_ref": transform_cameras(tables.cam_to_ref[row], M).astype(np.float32),
             "bev_transform": M.astype(np.float32),
             "radar_points": points,
             "radar_features": features,
@@ -470,9 +266,8 @@ class Car1Dataset(Dataset):
     def radar(self, row: int, rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
         """(points, features) of a store row after the radar filter and the point cap.
 
-        Features are encoded from the kept points with prepare's own ``encode_radar_features``
-        (the stored radar/features are exactly that; tests check it): cheaper than a second
-        read per sample."""
+        Features are CaR1's encoding of the kept points (``encode_radar_features``); the store
+        holds no features: encoding costs less than reading them would (docs/cache-format.md)."""
         count = int(self.tables.radar_count[row])
         points = self._row("radar/points", row)[:count]
         keep = radar_keep_mask(points[:, _COLUMN["invalid_state"]], points[:, _COLUMN["dyn_prop"]],

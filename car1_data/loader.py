@@ -21,7 +21,7 @@ from torch.utils.data import BatchSampler, DataLoader, DistributedSampler, Sampl
 from car1_data.dataset import LABEL_GRIDS, Car1Dataset
 from car1_data.errors import Car1InputError
 
-BATCH_KEYS_STACKED = ("intrinsics", "image_transform", "cam_to_ego", "bev_transform") + tuple(
+BATCH_KEYS_STACKED = ("intrinsics", "image_transform", "cam_to_ref", "bev_transform") + tuple(
     f"{kind}_{grid.name}" for grid in LABEL_GRIDS for kind in ("target", "valid")
 )
 IMAGE_KEYS = ("images", "stored_images")  # network inputs, or decoded stored images for the device warp

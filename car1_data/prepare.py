@@ -30,7 +30,6 @@ from car1_data.conventions import (
     IMAGE_HEIGHT,
     IMAGE_WIDTH,
     MIN_TARGET_VISIBILITY,
-    RADAR_FEATURE_NAMES,
     RADAR_ORDER,
     RADAR_POINT_COLUMNS,
     REF_CHANNEL,
@@ -43,7 +42,7 @@ from car1_data.errors import Car1InputError
 from car1_data.images import encode_jpeg, load_resized, resize_matrix, stored_image_size
 from car1_data.labels import box_footprints, rasterise_vehicle_labels, vehicle_mask
 from car1_data.nuscenes_index import NuScenesIndex, SampleInfo, build_index, open_nuscenes
-from car1_data.radar_accumulate import MissingSweepError, accumulate_radar, encode_radar_features
+from car1_data.radar_accumulate import MissingSweepError, accumulate_radar
 from car1_data.radar_pcd import RadarPcdError
 from car1_data.store import (
     GRIDS_STORED,
@@ -174,7 +173,7 @@ def prepare_sample(sample: SampleInfo, options: PrepareOptions, layout: StoreLay
     row["camera/jpeg_size"] = sizes
     row["camera/image_size"] = np.tile(np.array([w, h], dtype=np.int32), (len(CAMERA_ORDER), 1))
     row["camera/intrinsics"] = intrinsics
-    row["camera/cam_to_ego"] = np.stack([cam.cam_to_ref for cam in sample.cameras])
+    row["camera/cam_to_ref"] = np.stack([cam.cam_to_ref for cam in sample.cameras])
     row["camera/timestamp"] = np.array([cam.timestamp for cam in sample.cameras], dtype=np.int64)
 
     # radar
@@ -187,11 +186,8 @@ def prepare_sample(sample: SampleInfo, options: PrepareOptions, layout: StoreLay
     )
     n = len(radar.points)
     points = np.zeros((layout.radar_capacity, len(RADAR_POINT_COLUMNS)), dtype=np.float32)
-    features = np.zeros((layout.radar_capacity, len(RADAR_FEATURE_NAMES)), dtype=np.float32)
     points[:n] = radar.points
-    features[:n] = encode_radar_features(radar.points)
-    row["radar/points"] = points
-    row["radar/features"] = features
+    row["radar/points"] = points  # CaR1's features are the loader's encoding of these (no stored copy)
     row["radar/count"] = np.int32(n)
     row["radar/sweeps"] = radar.sweeps_per_radar.astype(np.uint8)
 
@@ -260,9 +256,11 @@ def write_shard(shard: int, start: int, samples: list[SampleInfo], options: Prep
         radar_points += int(row.get("radar/count", 0))
         if _TICKS is not None:
             _TICKS.put(1)
-    group = zarr.open_group(layout.path, mode="r+")
-    for spec in specs:
-        group[spec.name][start : start + len(samples)] = rows[spec.name]
+    # every file written, all-zero ones too (zarr skips those by default): a missing file is then damage
+    with zarr.config.set({"array.write_empty_chunks": True}):
+        group = zarr.open_group(layout.path, mode="r+")
+        for spec in specs:
+            group[spec.name][start : start + len(samples)] = rows[spec.name]
     marker = {"shard": shard, "start": start, "samples": len(samples), "skipped": skipped, "radar_points": radar_points}
     _write_json_atomic(Path(layout.progress_dir) / f"shard-{shard:06d}.json", marker)
     return marker
@@ -351,7 +349,6 @@ def store_attrs(index: NuScenesIndex, options: PrepareOptions, layout: StoreLayo
         "image_pixel_convention": "pixel centres at integer coordinates; K of the stored image",
         "radar": {
             "point_columns": list(RADAR_POINT_COLUMNS),
-            "feature_names": list(RADAR_FEATURE_NAMES),
             "capacity": layout.radar_capacity,
             "velocities": "vx_comp, vy_comp, vx, vy rotated into ref with the full rotation of sensor_to_ref",
             "object_motion_compensation": options.object_motion_compensation,

@@ -1,14 +1,34 @@
-"""The prepared store: one zarr v3 group per split, described by ``STORE_ARRAYS``.
+"""The prepared store: one zarr v3 group per split, its layout (``store_arrays``) and its
+reading (``ArrayReader``, ``StoreTables``).
 
-Every array has one sample per chunk on axis 0 and shards of ``samples_per_shard``
-samples; every chunk carries a CRC32C checksum. All arrays are plain numeric (tokens are
-ASCII bytes in uint8, JPEGs zero-padded uint8 with their sizes), so any zarr v3 reader can
-open them. ``attrs["car1"]`` describes the rest (options, frame, grids, orders, names).
+Layout. Every array has the samples on axis 0 and named dimensions (zarr v3
+``dimension_names``: ``xarray.open_zarr(store, group="boxes")`` opens a group as one Dataset).
+Two chunk layouts, both plain zarr v3 (bytes -> zstd -> crc32c per chunk):
+
+- *small* arrays (tokens, poses, calibration, counts, boxes): one chunk of
+  ``samples_per_shard`` samples, no inner chunks, so any zarr reader reads a whole column in
+  one call per shard; car1 reads them whole once (``StoreTables``);
+- *per-sample* arrays (JPEGs, radar points, BEV maps): shards of ``samples_per_shard``
+  samples with one sample per inner chunk, so the loader reads one sample with one pread.
+
+A shard (or small chunk) is one file, written whole by one prepare worker; every file is
+written even when all zero (``write_empty_chunks``), so a missing file is damage. Array
+attributes carry CF-style ``units``, ``long_name`` and ``frame``, and per-column names and
+units where the last axis holds different quantities. ``attrs["car1"]`` describes the rest.
 docs/cache-format.md documents each array; tests/test_cache_format_doc.py keeps the two in step.
+
+Reading. ``ArrayReader`` decodes chunk files straight from the zarr v3 metadata in each
+array's ``zarr.json`` (not zarr-python internals): zarr-python costs ~0.5-1 ms per call, which
+is several ms per loader sample and minutes for a whole per-sample-chunked column. Checksums
+are verified; a layout it does not know is read through zarr-python, with a warning.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+import os
+import threading
+import warnings
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -18,65 +38,106 @@ from car1_data.conventions import (
     CAMERA_ORDER,
     GRID_200,
     GRID_256,
-    RADAR_FEATURE_NAMES,
     RADAR_ORDER,
     RADAR_POINT_COLUMNS,
 )
 from car1_data.errors import Car1InputError
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 GRIDS_STORED = (GRID_200, GRID_256)
 TOKEN_LENGTH = 32
+# nuScenes timestamps are Unix microseconds; CF's "since" form lets xarray decode them as datetimes
+UNIX_MICROSECONDS = "microseconds since 1970-01-01 00:00:00"
+DIMENSIONLESS = "1"  # CF's unit for counts, indices, flags and codes
+
+RADAR_POINT_UNITS: dict[str, str] = {
+    "x": "m", "y": "m", "z": "m", "rcs": "dBsm", "vx_comp": "m/s", "vy_comp": "m/s", "vx": "m/s", "vy": "m/s",
+    "dt": "s", "dyn_prop": "1", "ambig_state": "1", "invalid_state": "1", "pdh0": "1", "is_quality_valid": "1",
+    "x_rms": "1", "y_rms": "1", "vx_rms": "1", "vy_rms": "1", "sensor": "1", "sweep": "1",
+}
+assert tuple(RADAR_POINT_UNITS) == RADAR_POINT_COLUMNS
 
 
 @dataclass(frozen=True)
 class ArraySpec:
+    """One store array. ``dims`` names every axis (the first is "sample"); ``columns``, when
+    given, names the entries of the last axis with their units."""
+
     name: str
     sample_shape: tuple[int, ...]
     dtype: str
-    unit: str
-    description: str
-    compress_level: int = 3  # zstd level; 0 = no compression (data that does not shrink)
+    dims: tuple[str, ...]
+    units: str
+    long_name: str
+    frame: str = "none"
+    columns: tuple[tuple[str, str], ...] = ()  # (name, unit) per entry of the last axis
+    per_sample: bool = False  # sharded, one sample per inner chunk (read per sample by the loader)
+    compress_level: int = 3  # zstd level
+
+    def attributes(self) -> dict:
+        attrs = {"units": self.units, "long_name": self.long_name, "frame": self.frame}
+        if self.columns:
+            attrs["column_names"] = [c for c, _ in self.columns]
+            attrs["column_units"] = [u for _, u in self.columns]
+        return attrs
 
 
 def store_arrays(radar_capacity: int, box_capacity: int, jpeg_capacity: int) -> tuple[ArraySpec, ...]:
     """Every array of a store, per-sample shape first-axis-less."""
     n_cam, n_radar = len(CAMERA_ORDER), len(RADAR_ORDER)
+    xyz = (("x", "m"), ("y", "m"), ("z", "m"))
+    one = DIMENSIONLESS
     specs = [
-        ArraySpec("sample/token", (TOKEN_LENGTH,), "uint8", "ASCII", "nuScenes sample token, 32 ASCII hex characters"),
-        ArraySpec("sample/timestamp", (), "int64", "microseconds", "t_ref: timestamp of the LIDAR_TOP key frame"),
-        ArraySpec("sample/scene", (), "int32", "index", "index into attrs car1.scenes"),
-        ArraySpec("sample/ego_to_global", (4, 4), "float64", "m", "ref -> global (ego pose at t_ref)"),
-        ArraySpec("sample/valid", (), "uint8", "flag", "1 = sample written; 0 = left out (--on-error skip, listed in attrs car1.skipped)"),
-        ArraySpec("camera/jpeg", (n_cam, jpeg_capacity), "uint8", "bytes",
-                  "JPEG file bytes per camera (camera_order), zero-padded; the first jpeg_size bytes are the file", 1),
-        ArraySpec("camera/jpeg_size", (n_cam,), "int32", "bytes", "length of each JPEG in camera/jpeg"),
-        ArraySpec("camera/image_size", (n_cam, 2), "int32", "pixels", "(width, height) of each stored image"),
-        ArraySpec("camera/intrinsics", (n_cam, 3, 3), "float64", "pixels", "K of the stored image (pixel centres at integers)"),
-        ArraySpec("camera/cam_to_ego", (n_cam, 4, 4), "float64", "m", "camera at its own timestamp -> ref"),
-        ArraySpec("camera/timestamp", (n_cam,), "int64", "microseconds", "timestamp of each image"),
-        ArraySpec("radar/points", (radar_capacity, len(RADAR_POINT_COLUMNS)), "float32", "see columns",
-                  "accumulated radar points in ref, columns in attrs car1.radar.point_columns; rows >= radar/count are 0"),
-        ArraySpec("radar/features", (radar_capacity, len(RADAR_FEATURE_NAMES)), "float32", "see names",
-                  "CaR1's 42-feature encoding of each point, names in attrs car1.radar.feature_names"),
-        ArraySpec("radar/count", (), "int32", "points", "number of valid rows in radar/points and radar/features"),
-        ArraySpec("radar/sweeps", (n_radar,), "uint8", "sweeps", "sweeps accumulated per radar (radar_order)"),
-        ArraySpec("boxes/center", (box_capacity, 3), "float32", "m", "box centre in ref"),
-        ArraySpec("boxes/size", (box_capacity, 3), "float32", "m", "(w, l, h): l along the heading"),
-        ArraySpec("boxes/yaw", (box_capacity,), "float32", "rad", "heading of the box x axis in the ref xy plane"),
-        ArraySpec("boxes/footprint", (box_capacity, 4, 2), "float32", "m",
-                  "xy of the bottom rectangle's corners in ref, in order around it: the labels' polygons"),
-        ArraySpec("boxes/category", (box_capacity,), "int16", "index", "index into attrs car1.categories; -1 = padding"),
-        ArraySpec("boxes/visibility", (box_capacity,), "uint8", "token", "nuScenes visibility token 1..4"),
-        ArraySpec("boxes/num_lidar_pts", (box_capacity,), "int32", "points", "lidar points in the box (nuScenes)"),
-        ArraySpec("boxes/num_radar_pts", (box_capacity,), "int32", "points", "radar points in the box (nuScenes)"),
-        ArraySpec("boxes/count", (), "int32", "boxes", "number of valid rows in boxes/*"),
+        ArraySpec("sample/token", (TOKEN_LENGTH,), "uint8", ("sample", "char"), one,
+                  "nuScenes sample token, 32 ASCII hex characters as bytes"),
+        ArraySpec("sample/timestamp", (), "int64", ("sample",), UNIX_MICROSECONDS,
+                  "t_ref: timestamp of the LIDAR_TOP key frame"),
+        ArraySpec("sample/scene", (), "int32", ("sample",), one, "index into attrs car1.scenes"),
+        ArraySpec("sample/ego_to_global", (4, 4), "float64", ("sample", "row", "col"), "m",
+                  "ego pose at t_ref, 4x4 homogeneous (translation in m)", "ref -> global"),
+        ArraySpec("sample/valid", (), "uint8", ("sample",), one,
+                  "1 = sample written; 0 = left out (--on-error skip, listed in attrs car1.skipped)"),
+        ArraySpec("camera/jpeg", (n_cam, jpeg_capacity), "uint8", ("sample", "camera", "byte"), one,
+                  "JPEG file bytes per camera (attrs car1.camera_order), zero-padded; the first jpeg_size bytes are the file",
+                  per_sample=True, compress_level=1),  # JPEG bytes do not shrink; the zero padding does
+        ArraySpec("camera/jpeg_size", (n_cam,), "int32", ("sample", "camera"), "byte", "length of each JPEG in camera/jpeg"),
+        ArraySpec("camera/image_size", (n_cam, 2), "int32", ("sample", "camera", "wh"), "px",
+                  "size of each stored image", columns=(("width", "px"), ("height", "px"))),
+        ArraySpec("camera/intrinsics", (n_cam, 3, 3), "float64", ("sample", "camera", "k_row", "k_col"), "px",
+                  "K of the stored image (pixel centres at integer coordinates)", "camera -> pixels"),
+        ArraySpec("camera/cam_to_ref", (n_cam, 4, 4), "float64", ("sample", "camera", "row", "col"), "m",
+                  "camera pose, 4x4 homogeneous (translation in m): camera at its own timestamp -> ref", "camera -> ref"),
+        ArraySpec("camera/timestamp", (n_cam,), "int64", ("sample", "camera"), UNIX_MICROSECONDS, "timestamp of each image"),
+        ArraySpec("radar/points", (radar_capacity, len(RADAR_POINT_COLUMNS)), "float32", ("sample", "point", "column"),
+                  "see column_units", "accumulated radar points; rows >= radar/count are 0", "ref",
+                  columns=tuple(RADAR_POINT_UNITS.items()), per_sample=True),
+        ArraySpec("radar/count", (), "int32", ("sample",), one, "number of valid rows in radar/points"),
+        ArraySpec("radar/sweeps", (n_radar,), "uint8", ("sample", "radar"), one,
+                  "sweeps accumulated per radar (attrs car1.radar_order)"),
+        ArraySpec("boxes/center", (box_capacity, 3), "float32", ("sample", "box", "xyz"), "m", "box centre", "ref",
+                  columns=xyz),
+        ArraySpec("boxes/size", (box_capacity, 3), "float32", ("sample", "box", "wlh"), "m",
+                  "box size; l along the heading, w across", columns=(("w", "m"), ("l", "m"), ("h", "m"))),
+        ArraySpec("boxes/yaw", (box_capacity,), "float32", ("sample", "box"), "rad",
+                  "heading of the box x axis in the ref xy plane", "ref"),
+        ArraySpec("boxes/footprint", (box_capacity, 4, 2), "float32", ("sample", "box", "corner", "xy"), "m",
+                  "xy of the bottom rectangle's corners, in order around it: the labels' polygons", "ref",
+                  columns=xyz[:2]),
+        ArraySpec("boxes/category", (box_capacity,), "int16", ("sample", "box"), one,
+                  "index into attrs car1.categories; -1 = padding"),
+        ArraySpec("boxes/visibility", (box_capacity,), "uint8", ("sample", "box"), one, "nuScenes visibility token 1..4"),
+        ArraySpec("boxes/num_lidar_pts", (box_capacity,), "int32", ("sample", "box"), one, "lidar points in the box (nuScenes)"),
+        ArraySpec("boxes/num_radar_pts", (box_capacity,), "int32", ("sample", "box"), one, "radar points in the box (nuScenes)"),
+        ArraySpec("boxes/count", (), "int32", ("sample",), one, "number of valid rows in boxes/*"),
     ]
     for grid in GRIDS_STORED:
-        specs.append(ArraySpec(f"bev/visibility_{grid.name}", grid.shape, "uint8", "token",
-                               f"highest visibility token of vehicle footprints covering each cell centre of grid {grid.name}, 0 = none"))
-        specs.append(ArraySpec(f"bev/vehicle_{grid.name}", grid.shape, "uint8", "flag",
-                               f"vehicle target on grid {grid.name}: bev/visibility_{grid.name} >= 2"))
+        dims = ("sample", f"x_{grid.name}", f"y_{grid.name}")
+        frame = f"ref, grid {grid.name} (attrs car1.grids)"
+        specs.append(ArraySpec(f"bev/visibility_{grid.name}", grid.shape, "uint8", dims, one,
+                               "highest visibility token of vehicle footprints covering each cell centre, 0 = none",
+                               frame, per_sample=True))
+        specs.append(ArraySpec(f"bev/vehicle_{grid.name}", grid.shape, "uint8", dims, one,
+                               f"vehicle target: bev/visibility_{grid.name} >= 2", frame, per_sample=True))
     return tuple(specs)
 
 
@@ -87,50 +148,62 @@ def create_store(path: Path, num_samples: int, specs: tuple[ArraySpec, ...], sam
 
     group = zarr.open_group(str(path), mode="w", zarr_format=3)
     for spec in specs:
-        compressors = ([ZstdCodec(level=spec.compress_level)] if spec.compress_level else []) + [Crc32cCodec()]
+        whole = (samples_per_shard, *spec.sample_shape)
         group.create_array(
             spec.name,
             shape=(num_samples, *spec.sample_shape),
-            chunks=(1, *spec.sample_shape),
-            shards=(samples_per_shard, *spec.sample_shape),
+            chunks=(1, *spec.sample_shape) if spec.per_sample else whole,
+            shards=whole if spec.per_sample else None,
             dtype=spec.dtype,
-            compressors=compressors,
+            compressors=[ZstdCodec(level=spec.compress_level), Crc32cCodec()],
             filters=None,
             fill_value=0,
-            # every shard gets a file, even an all-zero one: a lost shard is then always detectable
-            config={"write_empty_chunks": True},
-            attributes={"unit": spec.unit, "description": spec.description},
+            dimension_names=spec.dims,
+            attributes=spec.attributes(),
         )
     group.attrs["car1"] = attrs
 
 
 def read_car1_attrs(path: str | Path) -> dict:
     """attrs["car1"] of a store, or a clear error when ``path`` is no car1 store."""
-    import zarr
-
     path = Path(path)
     if not (path / "zarr.json").is_file():
         raise Car1InputError(f"{path}: not a zarr store (no zarr.json); create it with car1 prepare")
     try:
-        attrs = zarr.open_group(str(path), mode="r").attrs.asdict()
-    except Exception as err:  # a corrupt zarr.json
+        attrs = json.loads((path / "zarr.json").read_text()).get("attributes") or {}
+    except (OSError, ValueError, AttributeError) as err:  # a corrupt zarr.json
         raise Car1InputError(f"{path}: cannot open the store ({err})") from None
     if "car1" not in attrs:
         raise Car1InputError(f"{path}: a zarr store, but not one written by car1 prepare (no attrs car1)")
     return attrs["car1"]
 
 
-def open_store(path: str | Path, require_complete: bool = True):
-    """Open a prepared store read-only; refuse an incomplete or foreign-schema one."""
-    import zarr
+def check_schema(path: str | Path, meta: dict) -> None:
+    """Refuse a store of another schema version, in one line that says what to do."""
+    version = meta.get("schema_version")
+    if version == SCHEMA_VERSION:
+        return
+    if isinstance(version, int) and version < SCHEMA_VERSION:
+        raise Car1InputError(f"{path}: prepared by an older car1 (schema {version}, this car1 reads {SCHEMA_VERSION}): "
+                             "run car1 prepare again with --overwrite to rewrite it")
+    raise Car1InputError(f"{path}: store schema {version}, this car1 reads {SCHEMA_VERSION}: "
+                         "read it with the car1 that prepared it, or run car1 prepare again with --overwrite")
 
+
+def readable_store_attrs(path: str | Path, require_complete: bool = True) -> dict:
+    """attrs["car1"] of a store this car1 reads; refuses an incomplete or foreign-schema one."""
     meta = read_car1_attrs(path)
-    if meta.get("schema_version") != SCHEMA_VERSION:
-        raise Car1InputError(
-            f"{path}: store schema version {meta.get('schema_version')}, this car1 reads {SCHEMA_VERSION}; prepare it again"
-        )
+    check_schema(path, meta)
     if require_complete and not meta.get("complete"):
         raise Car1InputError(f"{path}: store is incomplete (prepare was interrupted); run the same car1 prepare command again to finish it")
+    return meta
+
+
+def open_store(path: str | Path, require_complete: bool = True):
+    """Open a prepared store read-only with zarr-python (see readable_store_attrs)."""
+    import zarr
+
+    readable_store_attrs(path, require_complete)
     return zarr.open_group(str(path), mode="r")
 
 
@@ -147,3 +220,256 @@ def encode_token(token: str) -> np.ndarray:
 
 def describe_grids() -> dict[str, Any]:
     return {grid.name: grid.describe() for grid in GRIDS_STORED}
+
+
+# --------------------------------------------------------------------------- reading
+
+_EMPTY = 2**64 - 1  # a shard index entry of a chunk that was never written
+_NUMERIC = ("uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64", "float32", "float64")
+
+
+class LayoutNotHandled(Exception):
+    """The array's metadata is not one of the layouts ArrayReader decodes itself."""
+
+
+def _chunk_codecs_ok(codecs: list, itemsize: int) -> bool:
+    """bytes (little endian) -> zstd -> crc32c, as prepare writes each chunk."""
+    if [c.get("name") for c in codecs] != ["bytes", "zstd", "crc32c"]:
+        return False
+    endian = (codecs[0].get("configuration") or {}).get("endian")
+    return endian == "little" or (itemsize == 1 and endian in (None, "little", "big"))
+
+
+def parse_layout(meta: dict) -> tuple[bool, tuple[int, ...]]:
+    """(sharded, rows per file) of an array's zarr.json when ArrayReader can decode it itself:
+    a regular grid split on axis 0 only, default "/" chunk keys, a numeric little-endian
+    dtype, and either per-chunk bytes-zstd-crc32c (one chunk per file) or sharding_indexed
+    with one-row inner chunks coded so and an index (bytes, crc32c) at the end."""
+    try:
+        shape = tuple(meta["shape"])
+        dtype = meta["data_type"]
+        grid = meta["chunk_grid"]
+        file_shape = tuple(grid["configuration"]["chunk_shape"])
+        keys = meta["chunk_key_encoding"]
+        codecs = meta["codecs"]
+    except (KeyError, TypeError) as err:
+        raise LayoutNotHandled(f"metadata lacks {err}") from None
+    if meta.get("zarr_format") != 3 or meta.get("storage_transformers"):
+        raise LayoutNotHandled("not plain zarr v3")
+    if dtype not in _NUMERIC or not shape or grid.get("name") != "regular" or file_shape[1:] != shape[1:]:
+        raise LayoutNotHandled(f"data type {dtype} / chunk grid {file_shape} for shape {shape}")
+    if keys.get("name") != "default" or (keys.get("configuration") or {}).get("separator", "/") != "/":
+        raise LayoutNotHandled(f"chunk key encoding {keys}")
+    itemsize = np.dtype(dtype).itemsize
+    if len(codecs) == 1 and codecs[0].get("name") == "sharding_indexed":
+        conf = codecs[0].get("configuration") or {}
+        index_codecs = [c.get("name") for c in conf.get("index_codecs", [])]
+        if (tuple(conf.get("chunk_shape", ())) != (1, *shape[1:]) or not _chunk_codecs_ok(conf.get("codecs", []), itemsize)
+                or index_codecs != ["bytes", "crc32c"] or conf.get("index_location", "end") != "end"):
+            raise LayoutNotHandled(f"sharding configuration {conf}")
+        return True, file_shape
+    if not _chunk_codecs_ok(codecs, itemsize):
+        raise LayoutNotHandled(f"codecs {[c.get('name') for c in codecs]}")
+    return False, file_shape
+
+
+class ArrayReader:
+    """A store array read straight from its files: one sample (``row``), a range of files
+    (``rows``) or all of it (``whole``). Each chunk's CRC32C (and each shard index's) is
+    checked and a missing file is damage (prepare writes every file). Shard indexes are
+    cached. An array in a layout it does not know (another writer, a new zarr) is read
+    with zarr-python instead, with a warning, rather than misread."""
+
+    def __init__(self, store_path: str | Path, name: str):
+        self.path = Path(store_path) / name if name else Path(store_path)
+        self.name = name
+        try:
+            meta = json.loads((self.path / "zarr.json").read_text())
+        except (OSError, ValueError) as err:
+            raise Car1InputError(f"{self.path}: cannot read the array's zarr.json ({err}); prepare the store again") from None
+        self.shape = tuple(meta["shape"])
+        self.dtype = np.dtype(meta["data_type"]) if meta.get("data_type") in _NUMERIC else None
+        self.fill = meta.get("fill_value", 0)
+        self._zarr = None
+        self.indexes: dict[int, np.ndarray] = {}
+        try:
+            self.sharded, file_shape = parse_layout(meta)
+            self.direct = True
+            self.rows_per_file = file_shape[0]
+        except LayoutNotHandled as why:
+            self.direct, self.sharded, self.rows_per_file = False, False, 1
+            warnings.warn(f"{self.path}: layout not read directly by car1 ({why}); reading it with zarr-python (slower)",
+                          stacklevel=2)
+        self.num_files = -(-self.shape[0] // self.rows_per_file) if self.shape else 0
+
+    # -- plumbing
+
+    def zarr_array(self):
+        if self._zarr is None:
+            import zarr
+
+            self._zarr = zarr.open_array(str(self.path), mode="r")
+        return self._zarr
+
+    def file(self, k: int) -> Path:
+        return self.path.joinpath("c", str(k), *(["0"] * (len(self.shape) - 1)))
+
+    def _missing(self, file: Path) -> Car1InputError:
+        return Car1InputError(f"{file}: shard file missing (store damaged); prepare the store again")
+
+    def _decode(self, chunk: bytes, file: Path, what: str, shape: tuple[int, ...]) -> np.ndarray:
+        import google_crc32c
+        from numcodecs import Zstd
+
+        if google_crc32c.value(chunk[:-4]) != int.from_bytes(chunk[-4:], "little"):
+            raise Car1InputError(f"{file}: {what} checksum mismatch (corrupt store)")
+        return np.frombuffer(Zstd().decode(chunk[:-4]), dtype=self.dtype.newbyteorder("<")).reshape(shape)
+
+    def _index(self, k: int, blob: bytes | None = None) -> np.ndarray:
+        """The shard index of file k: (rows_per_file, 2) uint64 offset, nbytes."""
+        import google_crc32c
+
+        index = self.indexes.get(k)
+        if index is None:
+            size = 16 * self.rows_per_file + 4
+            if blob is not None:
+                raw = blob[-size:]
+            else:
+                try:
+                    with open(self.file(k), "rb") as f:
+                        f.seek(-size, os.SEEK_END)
+                        raw = f.read()
+                except FileNotFoundError:
+                    raise self._missing(self.file(k)) from None
+            if google_crc32c.value(raw[:-4]) != int.from_bytes(raw[-4:], "little"):
+                raise Car1InputError(f"{self.file(k)}: shard index checksum mismatch (corrupt store)")
+            index = self.indexes[k] = np.frombuffer(raw[:-4], dtype="<u8").reshape(self.rows_per_file, 2)
+        return index
+
+    def _file_rows(self, k: int) -> np.ndarray:
+        """All rows of file k (rows_per_file of them; past the array's end: fill)."""
+        file = self.file(k)
+        try:
+            blob = file.read_bytes()
+        except FileNotFoundError:
+            raise self._missing(file) from None
+        if not self.sharded:
+            return self._decode(blob, file, "chunk", (self.rows_per_file, *self.shape[1:]))
+        out = np.full((self.rows_per_file, *self.shape[1:]), self.fill, dtype=self.dtype)
+        for j, (offset, nbytes) in enumerate(self._index(k, blob)):
+            if offset != _EMPTY and k * self.rows_per_file + j < self.shape[0]:
+                out[j] = self._decode(blob[int(offset): int(offset) + int(nbytes)], file, f"chunk {j}", self.shape[1:])
+        return out
+
+    # -- reads
+
+    def row(self, row: int) -> np.ndarray:
+        """One sample: for a sharded array one pread (its shard index cached)."""
+        if not self.direct:
+            return np.asarray(self.zarr_array()[row])
+        k, j = divmod(int(row), self.rows_per_file)
+        if not self.sharded:
+            return self._file_rows(k)[j]
+        offset, nbytes = (int(v) for v in self._index(k)[j])
+        if offset == _EMPTY:
+            return np.full(self.shape[1:], self.fill, dtype=self.dtype)
+        file = self.file(k)
+        with open(file, "rb") as f:
+            chunk = os.pread(f.fileno(), nbytes, offset)
+        return self._decode(chunk, file, f"chunk {j}", self.shape[1:])
+
+    def rows(self, start: int, stop: int) -> np.ndarray:
+        """Rows start..stop; reads each file they touch once."""
+        if not self.direct:
+            return np.asarray(self.zarr_array()[start:stop])
+        parts = []
+        per = self.rows_per_file
+        for k in range(start // per, -(-stop // per)):
+            lo, hi = max(start, k * per) - k * per, min(stop, (k + 1) * per) - k * per
+            parts.append(self._file_rows(k)[lo:hi])
+        return np.concatenate(parts) if parts else np.zeros((0, *self.shape[1:]), dtype=self.dtype)
+
+    def whole(self) -> np.ndarray:
+        return self.rows(0, self.shape[0])
+
+
+def read_whole_array(store_path: str | Path, name: str) -> np.ndarray:
+    """All of a store array (see ArrayReader): one file read per shard, checksums checked."""
+    return ArrayReader(store_path, name).whole()
+
+
+# --------------------------------------------------------------------------- what the loader holds
+
+
+@dataclass(frozen=True)
+class StoreTables:
+    """The small per-sample arrays of a store, as flat numpy (indexed by store row): read
+    once, no per-sample Python objects, so forked loader workers share these pages.
+
+    Boxes are packed without padding: sample row r owns ``box_offsets[r]:box_offsets[r+1]``.
+    """
+
+    num_rows: int
+    valid_rows: np.ndarray  # int64 store rows with sample/valid == 1
+    tokens: np.ndarray  # (rows,) fixed-width bytes "S32"
+    intrinsics: np.ndarray  # (rows, 6, 3, 3) float64
+    cam_to_ref: np.ndarray  # (rows, 6, 4, 4) float64
+    image_size: np.ndarray  # (rows, 6, 2) int32 (w, h)
+    jpeg_size: np.ndarray  # (rows, 6) int32
+    radar_count: np.ndarray  # (rows,) int32
+    box_offsets: np.ndarray  # (rows + 1,) int64
+    footprints: np.ndarray  # (boxes, 4, 2) float32, as stored
+    visibility: np.ndarray  # (boxes,) uint8
+    is_vehicle: np.ndarray  # (boxes,) bool
+
+    @classmethod
+    def read(cls, store_path: str | Path) -> "StoreTables":
+        meta = readable_store_attrs(store_path)
+
+        def whole(name: str) -> np.ndarray:
+            return read_whole_array(store_path, name)
+
+        vehicle_index = np.array([c in set(meta["vehicle_categories"]) for c in meta["categories"]] + [False], dtype=bool)
+        box_count = whole("boxes/count").astype(np.int64)
+        footprints = whole("boxes/footprint")
+        keep = np.arange(footprints.shape[1])[None, :] < box_count[:, None]  # drop padding rows
+        category = whole("boxes/category")[keep]
+        return cls(
+            num_rows=len(box_count),
+            valid_rows=np.flatnonzero(whole("sample/valid") == 1).astype(np.int64),
+            tokens=np.array([decode_token(t) for t in whole("sample/token")], dtype="S32"),
+            intrinsics=whole("camera/intrinsics").astype(np.float64),
+            cam_to_ref=whole("camera/cam_to_ref").astype(np.float64),
+            image_size=whole("camera/image_size").astype(np.int32),
+            jpeg_size=whole("camera/jpeg_size").astype(np.int32),
+            radar_count=whole("radar/count").astype(np.int32),
+            box_offsets=np.concatenate([[0], np.cumsum(box_count)]).astype(np.int64),
+            footprints=footprints.astype(np.float32)[keep],
+            visibility=whole("boxes/visibility").astype(np.uint8)[keep],
+            is_vehicle=vehicle_index[category],  # category -1 (padding) never survives `keep`
+        )
+
+    def nbytes(self) -> int:
+        return sum(getattr(self, f.name).nbytes for f in fields(self) if isinstance(getattr(self, f.name), np.ndarray))
+
+
+class ProcessReaders:
+    """What one process holds open of a store: an ArrayReader per array (shard indexes
+    cached) and scratch buffers per thread (loader threads share the rest). Made again
+    after a fork (``pid``): nothing opened before a fork is reused."""
+
+    def __init__(self, store_path: str):
+        self.pid = os.getpid()
+        self.store_path = store_path
+        self.readers: dict[str, ArrayReader] = {}
+        self.lock = threading.Lock()
+        self.scratch = threading.local()
+
+    def reader(self, name: str) -> ArrayReader:
+        reader = self.readers.get(name)
+        if reader is None:
+            with self.lock:
+                reader = self.readers.get(name)
+                if reader is None:
+                    reader = self.readers[name] = ArrayReader(self.store_path, name)
+        return reader

@@ -61,7 +61,7 @@ class StoredSample:
     scene: dict
     images: list[np.ndarray]  # RGB uint8 (H, W, 3) per camera, CAMERA_ORDER
     intrinsics: np.ndarray  # (6, 3, 3)
-    cam_to_ego: np.ndarray  # (6, 4, 4)
+    cam_to_ref: np.ndarray  # (6, 4, 4)
     radar_points: np.ndarray  # (n, columns) float32
     point_columns: tuple[str, ...]
     box_center: np.ndarray  # (b, 3)
@@ -99,7 +99,7 @@ def read_sample(store: str | Path, index: int, grid_name: str = GRID_200.name) -
         scene=meta["scenes"][scene_index],
         images=[decode_jpeg(jpegs[k, : sizes[k]]) for k in range(len(CAMERA_ORDER))],
         intrinsics=group["camera/intrinsics"][index],
-        cam_to_ego=group["camera/cam_to_ego"][index],
+        cam_to_ref=group["camera/cam_to_ref"][index],
         radar_points=group["radar/points"][index, :n_points],
         point_columns=tuple(meta["radar"]["point_columns"]),
         box_center=group["boxes/center"][index, :n_boxes],
@@ -130,8 +130,8 @@ def project_box_edges(sample: StoredSample, camera: int) -> list[np.ndarray]:
         return []
     rotation = np.stack([rotation_from_euler(float(yaw)) for yaw in sample.box_yaw])
     corners = box_corners(sample.box_center, sample.box_size, rotation)  # (b, 8, 3) in ref
-    ego_to_cam = invert(sample.cam_to_ego[camera])
-    cam = transform_points(ego_to_cam, corners.reshape(-1, 3)).reshape(corners.shape)
+    ref_to_cam = invert(sample.cam_to_ref[camera])
+    cam = transform_points(ref_to_cam, corners.reshape(-1, 3)).reshape(corners.shape)
     depth = cam[..., 2]
     pixels = cam @ sample.intrinsics[camera].T
     uv = pixels[..., :2] / np.where(depth > MIN_DEPTH, depth, 1.0)[..., None]

@@ -9,7 +9,7 @@ Batch contract (what the loader of issue 5 produces; B samples, cameras in ``CAM
 ``image_transform`` (B, 6, 3, 3) A: stored-image pixel -> network-input pixel (the image
                     augmentation). The network projects with A @ K; integer pixel coordinates
                     are pixel centres.
-``cam_to_ego``      (B, 6, 4, 4) camera -> ref after the BEV augmentation (may include its
+``cam_to_ref``      (B, 6, 4, 4) camera -> ref after the BEV augmentation (may include its
                     scale); the network inverts it.
 ``radar_points``    (N_total, >=3) float32, columns 0-2 = x, y, z in ref (further columns unused).
 ``radar_features``  (N_total, 42) float32 network input features of the points.
@@ -56,14 +56,14 @@ class CameraBranch(nn.Module):
         self.deformable = DeformableEncoder(cfg.image.fpn_channels, cfg.deformable, levels=len(cfg.image.out_indices))
         self.view = ViewTransform(cfg.image.fpn_channels, cfg.view, GRID_256)
 
-    def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, image_transform: torch.Tensor, cam_to_ego: torch.Tensor) -> torch.Tensor:
+    def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, image_transform: torch.Tensor, cam_to_ref: torch.Tensor) -> torch.Tensor:
         b, n_cam, _, h, w = images.shape
         if n_cam != len(CAMERA_ORDER):
             raise ValueError(f"expected {len(CAMERA_ORDER)} cameras in CAMERA_ORDER, got {n_cam}")
         if images.dtype == torch.uint8:
             images = normalise_images(images)
         levels = self.deformable(self.backbone(images.flatten(0, 1)))
-        return self.view(levels[0], intrinsics, image_transform, cam_to_ego, (h, w))
+        return self.view(levels[0], intrinsics, image_transform, cam_to_ref, (h, w))
 
 
 class CaR1(nn.Module):
@@ -83,7 +83,7 @@ class CaR1(nn.Module):
 
     # The three stages are separate methods so benchmarks and tools can run them apart.
     def encode_camera(self, batch: dict[str, Any]) -> torch.Tensor:
-        return self.camera(batch["images"], batch["intrinsics"], batch["image_transform"], batch["cam_to_ego"])
+        return self.camera(batch["images"], batch["intrinsics"], batch["image_transform"], batch["cam_to_ref"])
 
     def encode_radar(self, batch: dict[str, Any]) -> torch.Tensor:
         return self.radar(batch["radar_points"], batch["radar_features"], batch["radar_offsets"])

@@ -55,14 +55,14 @@ def bev_cell_index(grid: BevGrid, xy: torch.Tensor) -> tuple[torch.Tensor, torch
     return i.clamp(0, grid.size - 1), j.clamp(0, grid.size - 1), inside
 
 
-def ego_to_pixel_matrices(
-    intrinsics: torch.Tensor, image_transform: torch.Tensor, cam_to_ego: torch.Tensor
+def ref_to_pixel_matrices(
+    intrinsics: torch.Tensor, image_transform: torch.Tensor, cam_to_ref: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(ego_to_cam (..., 4, 4), A @ K (..., 3, 3)), both float32, built in float64.
+    """(ref_to_cam (..., 4, 4), A @ K (..., 3, 3)), both float32, built in float64.
 
-    cam_to_ego may carry the BEV augmentation's scale, so it is inverted in general (not as a
+    cam_to_ref may carry the BEV augmentation's scale, so it is inverted in general (not as a
     rigid transform). Built in float64 because bf16/fp16 would shift pixels by whole units.
     """
-    ego_to_cam = torch.linalg.inv(cam_to_ego.double())
+    ref_to_cam = torch.linalg.inv(cam_to_ref.double())
     pixel = image_transform.double() @ intrinsics.double()
-    return ego_to_cam.float(), pixel.float()
+    return ref_to_cam.float(), pixel.float()

@@ -61,7 +61,7 @@ def synthetic_batch(
         "images": torch.randn(batch_size, n_cam, 3, h, w, generator=gen),
         "intrinsics": k.expand(batch_size, n_cam, 3, 3).clone(),
         "image_transform": a.expand(batch_size, n_cam, 3, 3).clone(),
-        "cam_to_ego": cams.expand(batch_size, n_cam, 4, 4).clone(),
+        "cam_to_ref": cams.expand(batch_size, n_cam, 4, 4).clone(),
         "radar_points": points,
         "radar_features": torch.randn(total, feature_channels, generator=gen),
         "radar_offsets": torch.tensor(np.cumsum(counts), dtype=torch.long) if counts else torch.zeros(0, dtype=torch.long),

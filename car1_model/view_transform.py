@@ -2,7 +2,7 @@
 not LSS).
 
 The voxels are the 256 BEV grid's cells times ``z_bins`` height bins in ref. Each voxel centre
-is taken into every camera with the inverse of cam_to_ego and projected with A @ K (A: the image
+is taken into every camera with the inverse of cam_to_ref and projected with A @ K (A: the image
 augmentation's pixel transform). Where it lies 1-60 m in front of the camera and inside the
 image, the stride-8 feature map is sampled bilinearly there; a voxel's feature is the mean over
 the cameras that see it (zero where none does). Z is then folded into channels.
@@ -21,7 +21,7 @@ from torch import nn
 from car1_data.conventions import GRID_256, BevGrid
 
 from .config import ViewTransformConfig
-from .geometry import ego_to_pixel_matrices, voxel_centres
+from .geometry import ref_to_pixel_matrices, voxel_centres
 from .layers import ConvBnAct
 
 
@@ -36,7 +36,7 @@ def float32_region(device: torch.device) -> contextlib.AbstractContextManager:
 def lift_to_voxels(
     features: torch.Tensor,
     voxels: torch.Tensor,
-    ego_to_cam: torch.Tensor,
+    ref_to_cam: torch.Tensor,
     pixel_from_cam: torch.Tensor,
     image_size: tuple[int, int],
     depth_range: tuple[float, float],
@@ -44,7 +44,7 @@ def lift_to_voxels(
     """Mean over seeing cameras of bilinearly sampled features at projected voxel centres.
 
     features: (B, N_cam, C, Hf, Wf) maps covering the whole (H, W) network-input image;
-    voxels: (V, 3) in ref; ego_to_cam: (B, N_cam, 4, 4); pixel_from_cam: (B, N_cam, 3, 3) = A @ K.
+    voxels: (V, 3) in ref; ref_to_cam: (B, N_cam, 4, 4); pixel_from_cam: (B, N_cam, 3, 3) = A @ K.
     Returns (B, C, V) float32. Cameras are accumulated one at a time so that memory stays at a
     few (B, C, V) buffers whatever the number of cameras.
     """
@@ -57,7 +57,7 @@ def lift_to_voxels(
         total = features.new_zeros((b, c, voxels.shape[0]), dtype=torch.float32)
         seen = features.new_zeros((b, 1, voxels.shape[0]), dtype=torch.float32)
         for cam in range(n_cam):
-            in_cam = ego_to_cam[:, cam].float() @ homogeneous  # (B, 4, V)
+            in_cam = ref_to_cam[:, cam].float() @ homogeneous  # (B, 4, V)
             depth = in_cam[:, 2]
             pix = pixel_from_cam[:, cam].float() @ in_cam[:, :3]  # (B, 3, V)
             # Guard the division only; points behind the camera are masked by depth below.
@@ -91,12 +91,12 @@ class ViewTransform(nn.Module):
         features: torch.Tensor,
         intrinsics: torch.Tensor,
         image_transform: torch.Tensor,
-        cam_to_ego: torch.Tensor,
+        cam_to_ref: torch.Tensor,
         image_size: tuple[int, int],
     ) -> torch.Tensor:
         """(B, N_cam, C, Hf, Wf) -> (B, C * z_bins, size, size), channel index = c * z_bins + z."""
-        ego_to_cam, pixel_from_cam = ego_to_pixel_matrices(intrinsics, image_transform, cam_to_ego)
-        volume = lift_to_voxels(features, self.voxels, ego_to_cam, pixel_from_cam, image_size, self.cfg.depth_range)
+        ref_to_cam, pixel_from_cam = ref_to_pixel_matrices(intrinsics, image_transform, cam_to_ref)
+        volume = lift_to_voxels(features, self.voxels, ref_to_cam, pixel_from_cam, image_size, self.cfg.depth_range)
         b, c = volume.shape[:2]
         s = self.grid.size
         return volume.view(b, c * self.cfg.z_bins, s, s).to(features.dtype)
@@ -106,10 +106,10 @@ class ViewTransform(nn.Module):
         features: torch.Tensor,
         intrinsics: torch.Tensor,
         image_transform: torch.Tensor,
-        cam_to_ego: torch.Tensor,
+        cam_to_ref: torch.Tensor,
         image_size: tuple[int, int],
     ) -> torch.Tensor:
         b, n_cam = intrinsics.shape[:2]
         reduced = self.reduce(features)
         reduced = reduced.view(b, n_cam, *reduced.shape[1:])
-        return self.bev_conv(self.lift(reduced, intrinsics, image_transform, cam_to_ego, image_size))
+        return self.bev_conv(self.lift(reduced, intrinsics, image_transform, cam_to_ref, image_size))

@@ -14,7 +14,7 @@ from car1_data.conventions import MIN_TARGET_VISIBILITY, RADAR_ORDER, VEHICLE_CA
 from car1_data.errors import Car1InputError
 from car1_data.nuscenes_index import NuScenesIndex, build_index
 from car1_data.prepare import progress_path, store_path
-from car1_data.store import SCHEMA_VERSION, read_car1_attrs, store_arrays
+from car1_data.store import SCHEMA_VERSION, ArrayReader, check_schema, read_car1_attrs, store_arrays
 from cli.common import input_errors_exit_2
 from cli.app import app
 
@@ -84,38 +84,48 @@ def _expected_array_names(meta: dict) -> list[str]:
     return [spec.name for spec in specs]
 
 
-def _open_arrays(path: Path) -> dict:
+def _array_names(path: Path) -> list[str]:
     import zarr
 
     group = zarr.open_group(str(path), mode="r")
-    return {name: node for name, node in group.members(max_depth=None) if isinstance(node, zarr.Array)}
+    return sorted(name for name, node in group.members(max_depth=None) if isinstance(node, zarr.Array))
+
+
+def _store_meta(path: Path) -> dict:
+    """attrs car1 of a store of this car1's schema (another schema: one line, exit 2)."""
+    meta = read_car1_attrs(path)
+    check_schema(path, meta)
+    return meta
 
 
 def summarise_store(path: Path) -> dict:
     """What ``car1 inspect X.zarr`` reports: schema, options, completeness, samples, bytes
     on disk per array and per sample, radar point statistics. Reads only small arrays."""
     path = Path(path)
-    meta = read_car1_attrs(path)
-    arrays = _open_arrays(path)
+    meta = _store_meta(path)
+    names = _array_names(path)
     num_samples = int(meta.get("num_samples") or 0)
-    expected = _expected_array_names(meta)
-    missing = [name for name in expected if name not in arrays]
+    missing = [name for name in _expected_array_names(meta) if name not in names]
 
-    valid = np.asarray(arrays["sample/valid"][:], dtype=bool) if "sample/valid" in arrays else np.zeros(num_samples, bool)
+    def whole(name: str) -> np.ndarray:
+        return ArrayReader(path, name).whole()
+
+    valid = whole("sample/valid").astype(bool) if "sample/valid" in names else np.zeros(num_samples, bool)
     per_array = {}
-    for name, array in sorted(arrays.items()):
+    for name in names:
+        reader = ArrayReader(path, name)
         size = _tree_bytes(path / name)
-        per_array[name] = {"dtype": str(array.dtype), "shape": list(array.shape), "bytes": size,
+        per_array[name] = {"dtype": str(reader.dtype), "shape": list(reader.shape), "bytes": size,
                            "bytes_per_sample": size / max(num_samples, 1)}
     total = _tree_bytes(path)
 
     radar: dict = {}
-    if "radar/count" in arrays:
-        radar["points_per_sample"] = _stats(np.asarray(arrays["radar/count"][:])[valid])
-    if "radar/sweeps" in arrays:
-        sweeps = np.asarray(arrays["radar/sweeps"][:])[valid]
+    if "radar/count" in names:
+        radar["points_per_sample"] = _stats(whole("radar/count")[valid])
+    if "radar/sweeps" in names:
+        sweeps = whole("radar/sweeps")[valid]
         radar["sweeps_per_radar"] = {name: _stats(sweeps[:, k]) for k, name in enumerate(meta.get("radar_order", RADAR_ORDER))}
-    boxes = _stats(np.asarray(arrays["boxes/count"][:])[valid]) if "boxes/count" in arrays else None
+    boxes = _stats(whole("boxes/count")[valid]) if "boxes/count" in names else None
 
     progress = None
     split = meta.get("split")
@@ -150,78 +160,56 @@ def summarise_store(path: Path) -> dict:
     }
 
 
-# Arrays that are never all zero for a written sample. zarr writes no file for a shard whose
-# chunks all equal the fill value (0), so an absent shard file is normal for, e.g., the boxes
-# of empty scenes or sample/scene of scene 0; for these arrays it means a lost file.
-NEVER_ZERO_FOR_WRITTEN_SAMPLES = (
-    "sample/token", "sample/timestamp", "sample/ego_to_global", "sample/valid",
-    "camera/jpeg", "camera/jpeg_size", "camera/image_size", "camera/intrinsics",
-    "camera/cam_to_ego", "camera/timestamp", "radar/sweeps",
-)
-TOKEN_AND_TIME = ("sample/token", "sample/timestamp")  # written for skipped samples too
-
-
 def verify_store(path: Path) -> dict:
-    """Read every chunk of every array. zarr-python checks each chunk's CRC32C (and each
-    shard index's) and raises on a mismatch; a failing shard is re-read chunk by chunk to
-    name the samples. A shard whose file is absent reads silently as zeros: it is a failure
-    where the array cannot be all zero for the samples it holds."""
+    """Read every chunk of every array with car1's reader (store.ArrayReader: each chunk's
+    and each shard index's CRC32C checked); a failing file is re-read sample by sample to
+    name the samples. prepare writes every file, so a missing one in a complete store is
+    lost data; in an incomplete store it is a shard not yet written."""
     path = Path(path)
-    meta = read_car1_attrs(path)
-    arrays = _open_arrays(path)
+    meta = _store_meta(path)
+    names = _array_names(path)
     failures: list[dict] = []
     missing_shards: list[dict] = []
-    absent_zero_shards: list[dict] = []
+    unwritten_shards: list[dict] = []
     chunks_read = 0
-    valid = None
-    if "sample/valid" in arrays:
-        try:
-            valid = np.asarray(arrays["sample/valid"][:], dtype=bool)
-        except Exception:  # noqa: BLE001 - reported when the loop below reads it
-            valid = None
-    for name, array in sorted(arrays.items()):
-        num_samples = array.shape[0]
-        per = (array.shards or array.chunks)[0]
-        trailing = (0,) * (array.ndim - 1)
-        for shard, start in enumerate(range(0, num_samples, per)):
-            stop = min(start + per, num_samples)
-            key = array.metadata.encode_chunk_key((shard, *trailing))
-            if not (path / name / key).is_file():
-                item = {"array": name, "shard": shard, "samples": [start, stop - 1], "file": f"{name}/{key}"}
-                written = valid is None or bool(valid[start:stop].any()) or name in TOKEN_AND_TIME
-                lost = name in NEVER_ZERO_FOR_WRITTEN_SAMPLES and written and meta.get("complete")
-                (missing_shards if lost else absent_zero_shards).append(item)
+    for name in names:
+        reader = ArrayReader(path, name)
+        num_samples = reader.shape[0]
+        for shard in range(reader.num_files):
+            start, stop = shard * reader.rows_per_file, min((shard + 1) * reader.rows_per_file, num_samples)
+            file = reader.file(shard)
+            if reader.direct and not file.is_file():
+                item = {"array": name, "shard": shard, "samples": [start, stop - 1], "file": file.relative_to(path).as_posix()}
+                (missing_shards if meta.get("complete") else unwritten_shards).append(item)
                 continue
             try:
-                array[start:stop]
+                reader.rows(start, stop)
                 chunks_read += stop - start
                 continue
             except Exception:  # noqa: BLE001 - any decode error is a finding, located below
                 pass
             for sample in range(start, stop):
                 try:
-                    array[sample]
+                    reader.row(sample)
                 except Exception as err:  # noqa: BLE001
                     failures.append({"array": name, "sample": sample, "error": f"{type(err).__name__}: {err}"})
                 chunks_read += 1
     problems = []
     if not meta.get("complete"):
         problems.append("store is incomplete (prepare was interrupted); run the same car1 prepare command again")
-    if meta.get("schema_version") != SCHEMA_VERSION:
-        problems.append(f"schema version {meta.get('schema_version')}, this car1 reads {SCHEMA_VERSION}")
-    missing_arrays = [n for n in _expected_array_names(meta) if n not in arrays]
+    missing_arrays = [n for n in _expected_array_names(meta) if n not in names]
     if missing_arrays:
         problems.append(f"missing arrays: {', '.join(missing_arrays)}")
     if missing_shards:
         problems.append(f"{len(missing_shards)} shard files missing")
     if failures:
         problems.append(f"{len(failures)} chunks fail to read (checksum mismatch or corrupt data)")
-    if meta.get("complete") and "sample/valid" in arrays and not failures and not missing_shards:
-        valid = int(np.asarray(arrays["sample/valid"][:]).sum())
+    if meta.get("complete") and "sample/valid" in names and not failures and not missing_shards:
+        valid = int(ArrayReader(path, "sample/valid").whole().sum())
         if meta.get("num_valid") is not None and valid != meta["num_valid"]:
             problems.append(f"sample/valid counts {valid} valid samples, attrs car1.num_valid says {meta['num_valid']}")
     return {"ok": not problems, "problems": problems, "chunks_read": chunks_read, "failures": failures,
-            "missing_shards": missing_shards, "absent_all_zero_shards": absent_zero_shards}
+            "missing_shards": missing_shards, "unwritten_shards": unwritten_shards}
 
 
 def _print_store_summary(summary: dict) -> None:
@@ -260,9 +248,8 @@ def _print_store_summary(summary: dict) -> None:
 
 
 def _print_verify(result: dict) -> None:
-    absent = len(result["absent_all_zero_shards"])
-    print(f"verify: {result['chunks_read']} chunks read" + (f"; {absent} shards without a file read as all zero "
-                                                           f"(zarr writes no all-zero shard)" if absent else ""))
+    unwritten = len(result["unwritten_shards"])
+    print(f"verify: {result['chunks_read']} chunks read" + (f"; {unwritten} shards not written yet" if unwritten else ""))
     for item in result["missing_shards"]:
         print(f"  missing shard file {item['file']} (samples {item['samples'][0]}..{item['samples'][1]})")
     for item in result["failures"]:

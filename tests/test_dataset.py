@@ -18,6 +18,7 @@ from car1_data.dataset import Car1Dataset
 from car1_data.errors import Car1InputError
 from car1_data.images import decode_jpeg
 from car1_data.loader import collate, make_loader
+from car1_data.radar_accumulate import encode_radar_features
 from car1_data.store import open_store
 
 STORE_SAMPLES = 10
@@ -114,13 +115,13 @@ def _network_points(sample: dict, cam: int, rng: np.random.Generator) -> tuple[n
     AK = sample["image_transform"][cam].astype(np.float64) @ sample["intrinsics"][cam].astype(np.float64)
     rays = np.linalg.solve(AK, np.column_stack([q, np.ones(len(q))]).T).T
     p_cam = rays / rays[:, 2:] * rng.uniform(2, 40, (len(q), 1))
-    p_ref = p_cam @ sample["cam_to_ego"][cam, :3, :3].astype(np.float64).T + sample["cam_to_ego"][cam, :3, 3]
+    p_ref = p_cam @ sample["cam_to_ref"][cam, :3, :3].astype(np.float64).T + sample["cam_to_ref"][cam, :3, 3]
     return p_ref, q
 
 
-def _project(points_ref: np.ndarray, cam_to_ego: np.ndarray, K: np.ndarray) -> np.ndarray:
-    ego_to_cam = np.linalg.inv(cam_to_ego)
-    p_cam = points_ref @ ego_to_cam[:3, :3].T + ego_to_cam[:3, 3]
+def _project(points_ref: np.ndarray, cam_to_ref: np.ndarray, K: np.ndarray) -> np.ndarray:
+    ref_to_cam = np.linalg.inv(cam_to_ref)
+    p_cam = points_ref @ ref_to_cam[:3, :3].T + ref_to_cam[:3, 3]
     pix = p_cam @ K.T
     return pix[:, :2] / pix[:, 2:]
 
@@ -132,14 +133,14 @@ def _colour_error(dataset: Car1Dataset, group, sample: dict, index: int, cam: in
     row = int(dataset.rows[index])
     stored = decode_jpeg(group["camera/jpeg"][row, cam, : int(group["camera/jpeg_size"][row, cam])])
     p_aug, q = _network_points(sample, cam, np.random.default_rng(seed))
-    # the net side: project with A·K and the augmented cam_to_ego (q by construction; checked)
+    # the net side: project with A·K and the augmented cam_to_ref (q by construction; checked)
     AK = sample["image_transform"][cam].astype(np.float64) @ sample["intrinsics"][cam].astype(np.float64)
-    np.testing.assert_allclose(_project(p_aug, sample["cam_to_ego"][cam].astype(np.float64), AK), q, atol=2e-3)
-    # the unaugmented side: undo M, project with K and the stored cam_to_ego
+    np.testing.assert_allclose(_project(p_aug, sample["cam_to_ref"][cam].astype(np.float64), AK), q, atol=2e-3)
+    # the unaugmented side: undo M, project with K and the stored cam_to_ref
     M = sample["bev_transform"].astype(np.float64)
     p_ref = (np.linalg.inv(M) @ np.column_stack([p_aug, np.ones(len(p_aug))]).T).T[:, :3]
     K = dataset.tables.intrinsics[row, cam] if K_for_stored is None else K_for_stored
-    s = _project(p_ref, dataset.tables.cam_to_ego[row, cam], K).astype(np.float32)
+    s = _project(p_ref, dataset.tables.cam_to_ref[row, cam], K).astype(np.float32)
     inside = (s[:, 0] >= 0) & (s[:, 0] <= stored.shape[1] - 1) & (s[:, 1] >= 0) & (s[:, 1] <= stored.shape[0] - 1)
     assert inside.sum() > 100
     colour_stored = cv2.remap(stored, s[inside, None, 0], s[inside, None, 1], cv2.INTER_LINEAR)[:, 0].astype(np.float64)
@@ -187,7 +188,7 @@ def test_uint8_images_normalised_by_the_model_equal_the_float_images(store) -> N
         a, b = as_float[(1, index)], as_uint8[(1, index)]
         assert b["images"].dtype == np.uint8 and b["images"].shape == a["images"].shape
         np.testing.assert_allclose(normalise_images(torch.from_numpy(b["images"])).numpy(), a["images"], atol=2e-6)
-        for key in ("image_transform", "cam_to_ego", "target_200", "valid_256", "radar_points"):
+        for key in ("image_transform", "cam_to_ref", "target_200", "valid_256", "radar_points"):
             np.testing.assert_array_equal(a[key], b[key])
     with pytest.raises(Car1InputError, match="image_dtype"):
         Car1Dataset(store, image_dtype="float16")
@@ -209,7 +210,7 @@ def test_device_warp_of_stored_images_equals_the_loader_warp(store, group) -> No
     np.testing.assert_array_equal(stored[3], cv2.cvtColor(cv2.imdecode(blob, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB))
     reference = collate([on_cpu[(2, i)] for i in (0, 1)])
     batch = collate(samples)
-    for key in ("image_transform", "cam_to_ego", "target_200", "radar_points"):
+    for key in ("image_transform", "cam_to_ref", "target_200", "radar_points"):
         assert torch.equal(batch[key], reference[key]), key
     finished = finish_images(batch, (800, 320))
     assert "stored_images" not in finished and finished["images"].shape == (2, 6, 3, 320, 800)
@@ -262,7 +263,7 @@ def test_radar_rows_transformed_with_M_velocities_included(store, group) -> None
         row = int(dataset.rows[index])
         count = int(group["radar/count"][row])
         raw = np.asarray(group["radar/points"][row, :count], dtype=np.float64)
-        raw_features = np.asarray(group["radar/features"][row, :count], dtype=np.float64)
+        raw_features = encode_radar_features(raw.astype(np.float32)).astype(np.float64)  # before M
         M = sample["bev_transform"].astype(np.float64)
         points, features = sample["radar_points"], sample["radar_features"]
         assert len(points) == count > 0
@@ -284,7 +285,7 @@ def test_radar_filter_and_point_cap(store, group) -> None:
     points_all, features_all = unfiltered.radar(row, None)
     count = int(group["radar/count"][row])
     np.testing.assert_array_equal(points_all, np.asarray(group["radar/points"][row, :count]))
-    np.testing.assert_array_equal(features_all, np.asarray(group["radar/features"][row, :count]))  # encoded = stored
+    np.testing.assert_array_equal(features_all, encode_radar_features(points_all))
     points_kept, _ = devkit.radar(row, None)
     expected = ((points_all[:, COL["invalid_state"]] == 0) & (points_all[:, COL["dyn_prop"]] <= 6)
                 & (points_all[:, COL["ambig_state"]] == 3))
@@ -320,7 +321,7 @@ def test_same_seed_epoch_index_same_batches_with_0_and_2_workers(store) -> None:
     batch = batches[0][0]
     assert batch["images"].shape == (3, 6, 3, 320, 800) and batch["images"].dtype == torch.float32
     assert batch["radar_offsets"].dtype == torch.int64 and int(batch["radar_offsets"][-1]) == len(batch["radar_points"])
-    assert batch["target_256"].shape == (3, 1, 256, 256) and batch["cam_to_ego"].shape == (3, 6, 4, 4)
+    assert batch["target_256"].shape == (3, 1, 256, 256) and batch["cam_to_ref"].shape == (3, 6, 4, 4)
     # and the epoch matters: another epoch, other augmentations
     other = dataset[(2, 0)]
     assert not np.array_equal(other["bev_transform"], dataset[(1, 0)]["bev_transform"])
@@ -416,60 +417,10 @@ def test_worker_memory_stays_flat_over_epochs(store) -> None:
 # --------------------------------------------------------------------------- small arrays, batches
 
 
-TABLE_ARRAYS = ("sample/valid", "sample/token", "camera/intrinsics", "camera/cam_to_ego", "camera/image_size",
-                "camera/jpeg_size", "radar/count", "boxes/count", "boxes/footprint", "boxes/category", "boxes/visibility")
-
-
-def test_direct_shard_reader_equals_zarr_and_checks_crc(store, group, tmp_path) -> None:
-    import zarr
-
-    from car1_data.dataset import read_whole_array
-
-    for name in TABLE_ARRAYS:
-        direct = read_whole_array(store, name, group[name])
-        expected = np.asarray(group[name][:])
-        assert direct.dtype == expected.dtype and np.array_equal(direct, expected), name
-    plain = zarr.create_array(str(tmp_path / "plain.zarr"), shape=(5, 3), chunks=(2, 3), dtype="int16")  # no shards
-    plain[:] = np.arange(15).reshape(5, 3)
-    np.testing.assert_array_equal(read_whole_array(tmp_path / "plain.zarr", "", plain), np.arange(15).reshape(5, 3))
-    copy = tmp_path / "val.zarr"
-    shutil.copytree(store, copy)
-    shard = copy / "boxes" / "footprint" / "c" / "0" / "0" / "0" / "0"
-    blob = bytearray(shard.read_bytes())
-    blob[10] ^= 0xFF  # inside the first chunk
-    shard.write_bytes(bytes(blob))
-    with pytest.raises(Car1InputError, match="checksum"):
-        Car1Dataset(copy)
-    shard.unlink()
-    with pytest.raises(Car1InputError, match="shard file missing"):
-        Car1Dataset(copy)
-
-
-def test_row_reader_equals_zarr_and_checks_crc(store, group, tmp_path) -> None:
-    from car1_data.dataset import ShardRowReader
-
-    for name in ("camera/jpeg", "radar/points", "bev/visibility_200", "bev/visibility_256"):
-        reader = ShardRowReader(store, name, group[name])
-        assert reader.direct, name
-        for row in (0, 3, group[name].shape[0] - 1):
-            np.testing.assert_array_equal(reader.row(row), group[name][row], err_msg=name)
-    copy = tmp_path / "rows.zarr"
-    shutil.copytree(store, copy)
-    shard = copy / "radar" / "points" / "c" / "0" / "0" / "0"
-    blob = bytearray(shard.read_bytes())
-    blob[10] ^= 0xFF  # inside the first chunk
-    shard.write_bytes(bytes(blob))
-    import zarr
-
-    damaged = ShardRowReader(copy, "radar/points", zarr.open_group(str(copy), mode="r")["radar/points"])
-    with pytest.raises(Car1InputError, match="checksum"):
-        damaged.row(0)
-
-
 def test_collate_offsets_with_an_empty_sample() -> None:
     def fake(n_points: int, token: str) -> dict:
         sample = {"images": np.zeros((6, 3, 4, 8), np.float32), "intrinsics": np.zeros((6, 3, 3), np.float32),
-                  "image_transform": np.zeros((6, 3, 3), np.float32), "cam_to_ego": np.zeros((6, 4, 4), np.float32),
+                  "image_transform": np.zeros((6, 3, 3), np.float32), "cam_to_ref": np.zeros((6, 4, 4), np.float32),
                   "bev_transform": np.eye(4, dtype=np.float32), "token": token,
                   "radar_points": np.full((n_points, 20), n_points, np.float32),
                   "radar_features": np.zeros((n_points, 42), np.float32)}

@@ -20,9 +20,9 @@ FRONT, FRONT_LEFT = CAMERA_ORDER.index("CAM_FRONT"), CAMERA_ORDER.index("CAM_FRO
 
 def project(batch: dict, cam: int, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Reference projection in float64: (u, v, depth) of (N, 3) ref points in camera ``cam``."""
-    ego_to_cam = np.linalg.inv(batch["cam_to_ego"][0, cam].double().numpy())
+    ref_to_cam = np.linalg.inv(batch["cam_to_ref"][0, cam].double().numpy())
     pixel = batch["image_transform"][0, cam].double().numpy() @ batch["intrinsics"][0, cam].double().numpy()
-    p = xyz @ ego_to_cam[:3, :3].T + ego_to_cam[:3, 3]
+    p = xyz @ ref_to_cam[:3, :3].T + ref_to_cam[:3, 3]
     uvw = p @ pixel.T
     return uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2], p[:, 2]
 
@@ -53,7 +53,7 @@ def aim_at_feature_pixel(batch: dict, cam: int, point: np.ndarray) -> tuple[int,
 def lift(batch: dict, features: torch.Tensor) -> torch.Tensor:
     vt = ViewTransform(1, CFG)
     with torch.no_grad():
-        out = vt.lift(features, batch["intrinsics"], batch["image_transform"], batch["cam_to_ego"], IMAGE)
+        out = vt.lift(features, batch["intrinsics"], batch["image_transform"], batch["cam_to_ref"], IMAGE)
     return out.view(CFG.z_bins, GRID_256.size, GRID_256.size)
 
 
@@ -93,8 +93,8 @@ def test_two_cameras_triangulate_the_voxel():
     i, j, k = 161, 144, 1  # 13.4 m ahead, 6.6 m left: in the CAM_FRONT / CAM_FRONT_LEFT overlap
     point = voxel(i, j, k)
     # Move the two cameras apart (the synthetic rig shares one centre): rays cross at ~38 deg.
-    batch["cam_to_ego"][0, FRONT, :2, 3] = torch.tensor([1.5, 1.0])
-    batch["cam_to_ego"][0, FRONT_LEFT, :2, 3] = torch.tensor([8.0, -4.0])
+    batch["cam_to_ref"][0, FRONT, :2, 3] = torch.tensor([1.5, 1.0])
+    batch["cam_to_ref"][0, FRONT_LEFT, :2, 3] = torch.tensor([8.0, -4.0])
     assert [c for c in range(6) if visible(*project(batch, c, point))[0]] == [FRONT_LEFT, FRONT]
     features = torch.zeros(1, 6, 1, IMAGE[0] // STRIDE, IMAGE[1] // STRIDE)
     for cam in (FRONT, FRONT_LEFT):
@@ -116,7 +116,7 @@ def test_two_cameras_triangulate_the_voxel():
 
 def test_lifting_is_the_mean_over_seeing_cameras():
     """Constant features per camera against a float64 numpy visibility reference: checks the
-    depth limits, the image bounds, the inverse of cam_to_ego and the averaging."""
+    depth limits, the image bounds, the inverse of cam_to_ref and the averaging."""
     batch = synthetic_batch(1, IMAGE, 0)
     # A non-trivial image transform (a 0.9 zoom about a shifted centre) on every camera.
     zoom = torch.tensor([[0.9, 0.0, 9.0], [0.0, 0.9, 2.0], [0.0, 0.0, 1.0]])

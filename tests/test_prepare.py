@@ -19,7 +19,7 @@ from nuscenes.utils.data_classes import RadarPointCloud
 from nuscenes.utils.geometry_utils import BoxVisibility, view_points
 from pyquaternion import Quaternion
 
-from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, RADAR_ORDER, RADAR_POINT_COLUMNS
+from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, RADAR_FEATURE_NAMES, RADAR_ORDER, RADAR_POINT_COLUMNS
 from car1_data.errors import Car1InputError
 from car1_data.images import resize_matrix
 from car1_data.prepare import PrepareOptions, prepare, progress_path
@@ -65,16 +65,19 @@ def test_store_describes_itself(stores):
     meta = omc.attrs["car1"]
     assert meta["complete"] and meta["num_samples"] == LIMIT and meta["num_valid"] == LIMIT
     assert meta["camera_order"] == list(CAMERA_ORDER) and meta["radar_order"] == list(RADAR_ORDER)
-    assert meta["radar"]["point_columns"] == list(RADAR_POINT_COLUMNS) and len(meta["radar"]["feature_names"]) == 42
+    assert meta["radar"]["point_columns"] == list(RADAR_POINT_COLUMNS)
     assert meta["grids"]["200"]["resolution"] == 0.5 and meta["grids"]["256"]["x0"] == -51.2
     assert meta["options"]["radar_sweeps"] == 1 and len(meta["options_hash"]) == 16
     assert meta["image_size"] == [1000, 562]
     assert omc["radar/points"].shape == (LIMIT, 5 * 1 * 125, 20)
-    # one sample per chunk, CRC32C on every array
-    for name in ("radar/points", "bev/vehicle_200", "camera/jpeg", "sample/token"):
+    # per-sample arrays: one sample per inner chunk of a shard; small ones: one chunk per shard
+    for name in ("radar/points", "bev/vehicle_200", "camera/jpeg"):
         codecs = omc[name].metadata.codecs[0]
-        assert codecs.chunk_shape[0] == 1
+        assert codecs.chunk_shape[0] == 1 and omc[name].shards[0] == meta["samples_per_shard"]
         assert any(type(c).__name__ == "Crc32cCodec" for c in codecs.codecs)
+    for name in ("sample/token", "boxes/footprint", "camera/cam_to_ref"):
+        assert omc[name].shards is None and omc[name].chunks[0] == meta["samples_per_shard"]
+        assert any(type(c).__name__ == "Crc32cCodec" for c in omc[name].metadata.codecs)
 
 
 def test_numeric_arrays_read_by_tensorstore(stores):
@@ -85,7 +88,7 @@ def test_numeric_arrays_read_by_tensorstore(stores):
     omc, _ = stores
     root = Path(omc.store.root)
     names = [name for name, member in omc.members(max_depth=None) if isinstance(member, zarr.Array)]
-    assert len(names) == 28
+    assert len(names) == 27
     for name in names:
         spec = {"driver": "zarr3", "kvstore": {"driver": "file", "path": str(root / name)}}
         theirs = ts.open(spec, read=True).result().read().result()
@@ -162,11 +165,12 @@ def test_velocities_rotated_into_ref_by_hand(stores, real_nusc):
 
 
 def test_features_are_carl1_encoding(stores):
+    """The loader's features of stored points (the store holds no features) against a naive encoding."""
     omc, _ = stores
     n = int(omc["radar/count"][0])
-    points, features = omc["radar/points"][0][:n], omc["radar/features"][0][:n]
-    names = omc.attrs["car1"]["radar"]["feature_names"]
-    np.testing.assert_array_equal(features, encode_radar_features(points))
+    points = omc["radar/points"][0][:n]
+    features = encode_radar_features(points)
+    names = RADAR_FEATURE_NAMES
     for k in range(n):  # a naive per-point encoding as reference
         p = points[k]
         expect = [p[COL["rcs"]], p[COL["vx_comp"]], p[COL["vy_comp"]], p[COL["dt"]]]
@@ -228,16 +232,16 @@ def test_box_centres_project_like_devkit_scaled_to_stored_size(stores, real_nusc
         rec = real_nusc.get("sample", token)
         count = int(omc["boxes/count"][s])
         centers = omc["boxes/center"][s][:count].astype(np.float64)
-        K_all, cam_to_ego = omc["camera/intrinsics"][s], omc["camera/cam_to_ego"][s]
+        K_all, cam_to_ref = omc["camera/intrinsics"][s], omc["camera/cam_to_ref"][s]
         for c, channel in enumerate(CAMERA_ORDER):
             _, boxes, K = real_nusc.get_sample_data(rec["data"][channel], box_vis_level=BoxVisibility.ANY)
-            ego_to_cam = np.linalg.inv(cam_to_ego[c])
+            ref_to_cam = np.linalg.inv(cam_to_ref[c])
             for box in boxes:
                 if box.center[2] < 1.0:
                     continue
                 k = rec["anns"].index(box.token)
                 theirs = S @ np.append(view_points(box.center[:, None], K, normalize=True)[:2, 0], 1.0)
-                p = ego_to_cam[:3, :3] @ centers[k] + ego_to_cam[:3, 3]
+                p = ref_to_cam[:3, :3] @ centers[k] + ref_to_cam[:3, 3]
                 ours = K_all[c] @ p
                 np.testing.assert_allclose(ours[:2] / ours[2], theirs[:2], atol=2e-3)  # float32 box centres
                 checked += 1
