@@ -1,5 +1,6 @@
-"""docs/cache-format.md stays true: its reading example runs against a real store (plain
-zarr-python, no car1 import) and its array table lists exactly the store's arrays."""
+"""docs/cache-format.md stays true: its reading examples run against a real store (plain
+zarr-python and xarray, no car1 import), its array table lists exactly the store's arrays
+with their dtypes, dims, units and frames, and every file it says is written is there."""
 from __future__ import annotations
 
 import re
@@ -8,37 +9,32 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import REAL_VERSION
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "cache-format.md"
 EXAMPLE_PATH_LITERAL = '"prepared/val.zarr"'
 
 
 @pytest.fixture(scope="module")
-def small_store(real_dataroot, tmp_path_factory) -> Path:
-    from car1_data.prepare import PrepareOptions, prepare
-
-    out = tmp_path_factory.mktemp("cache_format_doc")
-    (summary,) = prepare(PrepareOptions(dataroot=str(real_dataroot), version=REAL_VERSION, split="val", out=str(out),
-                                        limit=4, radar_sweeps=1, workers=1, progress=False))
-    return Path(summary.path)
+def small_store(train_cache) -> Path:
+    """The session's cached val store (6 real samples, one scene, 1 radar sweep): read only."""
+    return train_cache / "val.zarr"
 
 
-def reading_example() -> str:
-    """The python block right after the ``<!-- reading-example -->`` marker."""
+def reading_example(marker: str = "reading-example") -> str:
+    """The python block right after the ``<!-- marker -->`` line."""
     text = DOC.read_text()
-    match = re.search(r"<!-- reading-example -->\s*```python\n(.*?)```", text, re.S)
-    assert match, "docs/cache-format.md lost its <!-- reading-example --> python block"
+    match = re.search(rf"<!-- {marker} -->\s*```python\n(.*?)```", text, re.S)
+    assert match, f"docs/cache-format.md lost its <!-- {marker} --> python block"
     return match.group(1)
 
 
-def documented_arrays() -> dict[str, tuple[str, str]]:
-    """{array name: (dtype, shape text)} from the rows of the doc's array table."""
+def documented_arrays() -> dict[str, tuple[str, ...]]:
+    """{array name: (dtype, shape text, dims, units, frame)} from the rows of the doc's array table."""
     rows = {}
     for line in DOC.read_text().splitlines():
-        match = re.match(r"\|\s*`([a-z]+/[a-z0-9_]+)`\s*\|\s*(\w+)\s*\|\s*(\([^|]*\))\s*\|", line)
+        match = re.match(r"\|\s*`([a-z]+/[a-z0-9_]+)`\s*\|\s*(\w+)\s*\|\s*(\([^|]*\))\s*\|([^|]*)\|([^|]*)\|([^|]*)\|", line)
         if match:
-            rows[match.group(1)] = (match.group(2), match.group(3))
+            rows[match.group(1)] = tuple(g.strip() for g in match.groups()[1:])
     return rows
 
 
@@ -87,11 +83,48 @@ def test_every_store_array_is_documented_and_vice_versa(small_store):
         f"undocumented: {sorted(set(specs) - set(documented))}; documented but not in store_arrays: "
         f"{sorted(set(documented) - set(specs))}")
     assert in_store == set(specs)
-    for name, (dtype, shape) in documented.items():
-        assert dtype == specs[name].dtype, f"{name}: doc says {dtype}, store has {specs[name].dtype}"
-        dims = [d for d in shape.strip("()").split(",") if d.strip()]
-        assert len(dims) == 1 + len(specs[name].sample_shape), f"{name}: doc shape {shape}"
-        assert group[name].ndim == len(dims)
+    for name, (dtype, shape, dims, units, frame) in documented.items():
+        spec = specs[name]
+        assert dtype == spec.dtype, f"{name}: doc says {dtype}, store has {spec.dtype}"
+        sizes = [d for d in shape.strip("()").split(",") if d.strip()]
+        assert len(sizes) == 1 + len(spec.sample_shape), f"{name}: doc shape {shape}"
+        assert group[name].ndim == len(sizes)
+        attrs = group[name].attrs
+        assert tuple(d.strip() for d in dims.split(",")) == spec.dims == tuple(group[name].metadata.dimension_names), name
+        assert units == spec.units == attrs["units"] and frame == spec.frame == attrs["frame"], name
+        assert attrs["long_name"] == spec.long_name, name
+
+
+def test_every_file_is_written_even_all_zero_ones(small_store):
+    """The doc says a missing file is damage because prepare writes all-zero files too."""
+    import zarr
+
+    group = zarr.open_group(str(small_store), mode="r")
+    for name, array in group.members(max_depth=None):
+        if isinstance(array, zarr.Array):
+            per = (array.shards or array.chunks)[0]
+            files = [f for f in (small_store / name / "c").rglob("*") if f.is_file()]
+            assert len(files) == -(-array.shape[0] // per), name
+    assert not group["sample/scene"][:].any()  # one scene: an all-zero array, its file written all the same
+
+
+def test_xarray_example_runs_and_reads_the_right_things(small_store):
+    import zarr
+
+    code = reading_example("xarray-example").replace(EXAMPLE_PATH_LITERAL, repr(str(small_store)))
+    assert "car1" not in code and 8 <= len([ln for ln in code.splitlines() if ln.strip()]) <= 20
+    namespace: dict = {}
+    exec(compile(code, str(DOC), "exec"), namespace)
+    group = zarr.open_group(str(small_store), mode="r")
+    counts = group["boxes/count"][:]
+    np.testing.assert_array_equal(namespace["box_counts"], counts)
+    np.testing.assert_array_equal(namespace["centres"].values, group["boxes/center"][0, : counts[0]])
+    assert namespace["centres"].dims == ("box", "xyz") and namespace["rcs_unit"] == "dBsm"
+    n = int(group["radar/count"][0])
+    np.testing.assert_array_equal(namespace["rcs"], group["radar/points"][0, :n, 3])
+    expected = group["sample/timestamp"][:].astype("datetime64[us]")
+    np.testing.assert_array_equal(namespace["times"].astype("datetime64[us]"), expected)
+    assert str(expected[0]).startswith("2018-")  # nuScenes' Unix microseconds, decoded
 
 
 def test_documented_attrs_exist(small_store):

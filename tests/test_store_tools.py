@@ -1,8 +1,11 @@
-"""car1 inspect X.zarr (report, --verify) and car1 show on a small real store."""
+"""The store as an interchange format and its tools, on a small real store: car1's one
+reader (store.ArrayReader) against zarr-python, xarray, every array's attributes, the old
+schema refused, car1 inspect X.zarr (report, --verify) and car1 show."""
 from __future__ import annotations
 
 import json
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +46,167 @@ def error_lines(result) -> list[str]:
     return [ln for ln in result.stderr.splitlines() if ln.startswith("car1: error:")]
 
 
+def array_names(store: Path) -> list[str]:
+    import zarr
+
+    group = zarr.open_group(str(store), mode="r")
+    return sorted(name for name, node in group.members(max_depth=None) if isinstance(node, zarr.Array))
+
+
+def flip_byte(file: Path, at: int = 10) -> None:
+    blob = bytearray(file.read_bytes())
+    blob[at] ^= 0xFF
+    file.write_bytes(bytes(blob))
+
+
+# --------------------------------------------------------------------------- the store's reader
+
+
+def test_reader_equals_zarr_python_on_every_array(small_store):
+    import zarr
+
+    from car1_data.store import ArrayReader
+
+    group = zarr.open_group(str(small_store), mode="r")
+    names = array_names(small_store)
+    assert len(names) == 27
+    for name in names:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # prepare's layout: read directly, no fallback warning
+            reader = ArrayReader(small_store, name)
+        assert reader.direct and reader.num_files == 2, name
+        expected = group[name][:]
+        whole = reader.whole()
+        assert whole.dtype == expected.dtype and np.array_equal(whole, expected), name
+        np.testing.assert_array_equal(reader.rows(1, 3), expected[1:3], err_msg=name)  # across two files
+        np.testing.assert_array_equal(reader.row(SAMPLES - 1), expected[-1], err_msg=name)
+
+
+def test_reader_checks_crc_and_a_missing_file_is_damage(small_store, tmp_path):
+    from car1_data.dataset import Car1Dataset
+    from car1_data.errors import Car1InputError
+    from car1_data.store import ArrayReader
+
+    store = copy_store(small_store, tmp_path)
+    flip_byte(store / "radar" / "points" / "c" / "0" / "0" / "0")  # per-sample shard: sample 0's chunk
+    reader = ArrayReader(store, "radar/points")
+    with pytest.raises(Car1InputError, match="chunk 0 checksum"):
+        reader.row(0)
+    np.testing.assert_array_equal(reader.row(1), ArrayReader(small_store, "radar/points").row(1))
+    flip_byte(store / "boxes" / "footprint" / "c" / "1" / "0" / "0" / "0")  # small array: one chunk per shard
+    with pytest.raises(Car1InputError, match="checksum"):
+        Car1Dataset(store)  # the loader's tables are read with the same reader
+    (store / "boxes" / "footprint" / "c" / "1" / "0" / "0" / "0").unlink()
+    with pytest.raises(Car1InputError, match="shard file missing"):
+        Car1Dataset(store)
+    (store / "radar" / "points" / "c" / "1" / "0" / "0").unlink()
+    with pytest.raises(Car1InputError, match="shard file missing"):
+        ArrayReader(store, "radar/points").row(2)
+
+
+@pytest.mark.parametrize("variant", ["index_at_start", "no_checksum", "layout_check_fails"])
+def test_reader_falls_back_to_zarr_python_on_a_layout_it_does_not_know(small_store, tmp_path, monkeypatch, variant):
+    """A layout car1's decoder does not handle (another writer, a future zarr) is read with
+    zarr-python, with a warning, never misread."""
+    import zarr
+    from zarr.codecs import Crc32cCodec, ShardingCodec, ZstdCodec
+
+    from car1_data import store as store_module
+
+    values = np.arange(6 * 3, dtype=np.int16).reshape(6, 3)
+    if variant == "layout_check_fails":  # prepare's own layout, with the check simulating a zarr it does not know
+        path, name = small_store, "boxes/count"
+        values = zarr.open_array(str(small_store / name), mode="r")[:]
+
+        def unknown(meta):
+            raise store_module.LayoutNotHandled("simulated unknown zarr layout")
+
+        monkeypatch.setattr(store_module, "parse_layout", unknown)
+    else:
+        path, name = tmp_path / "other.zarr", "x"
+        group = zarr.open_group(str(path), mode="w", zarr_format=3)
+        if variant == "index_at_start":
+            serializer = ShardingCodec(chunk_shape=(1, 3), codecs=[zarr.codecs.BytesCodec(), ZstdCodec(), Crc32cCodec()],
+                                       index_location="start")
+            array = group.create_array(name, shape=(6, 3), chunks=(2, 3), dtype="int16", serializer=serializer,
+                                       compressors=None, fill_value=0)
+        else:
+            array = group.create_array(name, shape=(6, 3), chunks=(2, 3), dtype="int16", fill_value=0)
+        array[:] = values
+    with pytest.warns(UserWarning, match="zarr-python"):
+        reader = store_module.ArrayReader(path, name)
+    assert not reader.direct
+    np.testing.assert_array_equal(reader.whole(), values)
+    np.testing.assert_array_equal(reader.row(3), values[3])
+    np.testing.assert_array_equal(reader.rows(1, 4), values[1:4])
+
+
+def test_xarray_opens_each_group_with_named_dims_and_units(small_store):
+    import xarray as xr
+    import zarr
+
+    from car1_data.store import read_car1_attrs, store_arrays
+
+    meta = read_car1_attrs(small_store)
+    specs = {s.name: s for s in store_arrays(meta["radar"]["capacity"], meta["boxes"]["capacity"], meta["jpeg_capacity"])}
+    group = zarr.open_group(str(small_store), mode="r")
+    tree = xr.open_datatree(small_store, engine="zarr", consolidated=False)
+    assert tree.attrs["car1"]["schema_version"] == 2
+    for name in ("sample", "camera", "radar", "boxes", "bev"):
+        dataset = xr.open_zarr(small_store, group=name, consolidated=False)
+        assert set(dataset.data_vars) == {s.split("/")[1] for s in specs if s.startswith(name + "/")}
+        assert dataset.sizes["sample"] == SAMPLES
+        for var, values in dataset.data_vars.items():
+            spec = specs[f"{name}/{var}"]
+            assert values.dims == spec.dims and values.attrs["long_name"] == spec.long_name, spec.name
+            raw = group[spec.name][:]
+            if spec.units.startswith("microseconds since"):  # decoded as datetimes: the Unix timestamps
+                assert values.dtype.kind == "M"
+                np.testing.assert_array_equal(values.values.astype("datetime64[us]").astype(np.int64), raw)
+            else:
+                assert values.attrs["units"] == spec.units, spec.name
+                np.testing.assert_array_equal(values.values, raw, err_msg=spec.name)
+        assert set(tree[name].data_vars) == set(dataset.data_vars)
+    boxes = xr.open_zarr(small_store, group="boxes", consolidated=False)
+    assert boxes.center.attrs["column_names"] == ["x", "y", "z"] and boxes.size.attrs["column_names"] == ["w", "l", "h"]
+
+
+def test_every_array_carries_units_long_name_frame_and_dims(small_store):
+    from car1_data.conventions import RADAR_POINT_COLUMNS
+
+    for name in array_names(small_store):
+        meta = json.loads((small_store / name / "zarr.json").read_text())
+        attrs, ndim = meta["attributes"], len(meta["shape"])
+        assert {"units", "long_name", "frame"} <= set(attrs) and all(attrs[k] for k in ("units", "long_name", "frame")), name
+        dims = meta["dimension_names"]
+        assert len(dims) == ndim and dims[0] == "sample" and len(set(dims)) == ndim, name
+        if "column_names" in attrs:
+            assert len(attrs["column_names"]) == len(attrs["column_units"]) == meta["shape"][-1], name
+    columns = {name: json.loads((small_store / name / "zarr.json").read_text())["attributes"].get("column_names")
+               for name in ("radar/points", "boxes/center", "boxes/size", "boxes/footprint", "camera/image_size")}
+    assert columns["radar/points"] == list(RADAR_POINT_COLUMNS) and all(columns.values()), columns
+    units = json.loads((small_store / "radar/points/zarr.json").read_text())["attributes"]["column_units"]
+    assert dict(zip(RADAR_POINT_COLUMNS, units))["vx_comp"] == "m/s" and units[:3] == ["m", "m", "m"]
+
+
+def test_a_store_of_the_old_schema_is_one_line_exit_2(small_store, tmp_path):
+    import zarr
+
+    from car1_data.dataset import Car1Dataset
+    from car1_data.errors import Car1InputError
+
+    store = copy_store(small_store, tmp_path)
+    group = zarr.open_group(str(store), mode="r+")
+    group.attrs["car1"] = {**group.attrs["car1"], "schema_version": 1}
+    for args in (("inspect", store), ("show", store, "--out", tmp_path / "x.png")):
+        result = car1(*args)
+        lines = error_lines(result)
+        assert result.exit_code == 2 and len(lines) == 1, result.output
+        assert "prepared by an older car1 (schema 1" in lines[0] and "car1 prepare again" in lines[0] and str(store) in lines[0]
+    with pytest.raises(Car1InputError, match="older car1"):
+        Car1Dataset(store)
+
+
 # --------------------------------------------------------------------------- inspect
 
 
@@ -52,7 +216,7 @@ def test_inspect_store_reports_samples_bytes_and_radar(small_store):
     result = car1("inspect", small_store, "--json")
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
-    assert report["complete"] and report["schema_version"] == 1 and report["options"]["radar_sweeps"] == 1
+    assert report["complete"] and report["schema_version"] == 2 and report["options"]["radar_sweeps"] == 1
     assert report["samples"] == {"total": SAMPLES, "valid": SAMPLES, "skipped": 0, "skipped_samples": []}
     files = sum(f.stat().st_size for f in small_store.rglob("*") if f.is_file())
     assert report["bytes"]["total"] == files and report["bytes"]["per_sample"] == files / SAMPLES
