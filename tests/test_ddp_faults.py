@@ -65,7 +65,7 @@ RANK_SCRIPT = textwrap.dedent(
         def getitems(self, keys):
             if self.augment:  # the training set
                 calls.append(keys)
-                if len(calls) == fail_at:  # the message ShardRowReader gives a damaged chunk
+                if len(calls) == fail_at:  # the message store.ArrayReader gives a damaged chunk
                     raise Car1InputError(f"{self.store_path}/camera/jpeg/c/0/0/0: chunk 1 checksum mismatch (corrupt store)")
             return real_getitems(self, keys)
 

@@ -83,9 +83,8 @@ def test_reader_equals_zarr_python_on_every_array(small_store):
 
 
 def test_reader_checks_crc_and_a_missing_file_is_damage(small_store, tmp_path):
-    from car1_data.dataset import Car1Dataset
     from car1_data.errors import Car1InputError
-    from car1_data.store import ArrayReader
+    from car1_data.store import ArrayReader, StoreTables
 
     store = copy_store(small_store, tmp_path)
     flip_byte(store / "radar" / "points" / "c" / "0" / "0" / "0")  # per-sample shard: sample 0's chunk
@@ -95,10 +94,10 @@ def test_reader_checks_crc_and_a_missing_file_is_damage(small_store, tmp_path):
     np.testing.assert_array_equal(reader.row(1), ArrayReader(small_store, "radar/points").row(1))
     flip_byte(store / "boxes" / "footprint" / "c" / "1" / "0" / "0" / "0")  # small array: one chunk per shard
     with pytest.raises(Car1InputError, match="checksum"):
-        Car1Dataset(store)  # the loader's tables are read with the same reader
+        StoreTables.read(store)  # what Car1Dataset reads when it is made
     (store / "boxes" / "footprint" / "c" / "1" / "0" / "0" / "0").unlink()
     with pytest.raises(Car1InputError, match="shard file missing"):
-        Car1Dataset(store)
+        StoreTables.read(store)
     (store / "radar" / "points" / "c" / "1" / "0" / "0").unlink()
     with pytest.raises(Car1InputError, match="shard file missing"):
         ArrayReader(store, "radar/points").row(2)
