@@ -267,7 +267,7 @@ class Car1Dataset(Dataset):
         """(points, features) of a store row after the radar filter and the point cap.
 
         Features are CaR1's encoding of the kept points (``encode_radar_features``); the store
-        holds no features: encoding costs less than reading them would (docs/cache-format.md)."""
+        holds no features: encoding costs about what reading them would (docs/cache-format.md)."""
         count = int(self.tables.radar_count[row])
         points = self._row("radar/points", row)[:count]
         keep = radar_keep_mask(points[:, _COLUMN["invalid_state"]], points[:, _COLUMN["dyn_prop"]],
