@@ -191,8 +191,8 @@ def test_every_array_carries_units_long_name_frame_and_dims(small_store):
 def test_a_store_of_the_old_schema_is_one_line_exit_2(small_store, tmp_path):
     import zarr
 
-    from car1_data.dataset import Car1Dataset
     from car1_data.errors import Car1InputError
+    from car1_data.store import StoreTables
 
     store = copy_store(small_store, tmp_path)
     group = zarr.open_group(str(store), mode="r+")
@@ -203,7 +203,7 @@ def test_a_store_of_the_old_schema_is_one_line_exit_2(small_store, tmp_path):
         assert result.exit_code == 2 and len(lines) == 1, result.output
         assert "prepared by an older car1 (schema 1" in lines[0] and "car1 prepare again" in lines[0] and str(store) in lines[0]
     with pytest.raises(Car1InputError, match="older car1"):
-        Car1Dataset(store)
+        StoreTables.read(store)  # what Car1Dataset reads first
 
 
 # --------------------------------------------------------------------------- inspect
