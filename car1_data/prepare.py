@@ -11,6 +11,7 @@ the store's attrs; a partial store with other options is refused unless --overwr
 from __future__ import annotations
 
 import concurrent.futures as cf
+import errno
 import hashlib
 import json
 import multiprocessing as mp
@@ -18,6 +19,7 @@ import os
 import queue
 import shutil
 import time
+import uuid
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -25,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from car1_data import __version__
+from car1_data.cpus import usable_cpus
 from car1_data.conventions import (
     CAMERA_ORDER,
     IMAGE_HEIGHT,
@@ -74,13 +77,15 @@ class PrepareOptions:
     image_scale: float = 0.625
     jpeg_quality: int = 95
     samples_per_shard: int = 32
-    workers: int = field(default_factory=lambda: os.cpu_count() or 1)
+    workers: int = field(default_factory=usable_cpus)  # the CPUs this process may use, not the machine's
     on_error: str = "fail"
     missing_sweeps: str = "fail"
     limit: int | None = None
     overwrite: bool = False
     vehicle_categories: tuple[str, ...] | None = None  # None: every vehicle.* category
     progress: bool = True
+    part: tuple[int, int] | None = None  # (I, N): only the shards k with k % N == I; --finalize marks complete
+    finalize: bool = False  # only check that every shard is present and whole, and mark the store complete
 
     def content_options(self) -> dict:
         """The options a store's content depends on (hashed; a resume must match them)."""
@@ -112,6 +117,11 @@ class PrepareOptions:
             (self.on_error in ON_ERROR, f"--on-error {self.on_error}: choose fail or skip"),
             (self.missing_sweeps in MISSING_SWEEPS, f"--missing-sweeps {self.missing_sweeps}: choose fail or skip"),
             (self.limit is None or self.limit >= 1, f"--limit {self.limit}: must be at least 1"),
+            (self.part is None or 0 <= self.part[0] < self.part[1],
+             f"--part {self.part and '/'.join(map(str, self.part))}: I/N with 0 <= I < N"),
+            (not (self.part and self.overwrite), "--overwrite with --part: parts share one store; remove it once before starting them"),
+            (not (self.part and self.finalize), "--finalize with --part: finalize once, without --part, after every part has finished"),
+            (not (self.finalize and self.overwrite), "--finalize with --overwrite: finalize checks an existing store, it does not replace it"),
         ]
         for ok, message in checks:
             if not ok:
@@ -240,10 +250,17 @@ def _init_worker(ticks) -> None:
 
 def write_shard(shard: int, start: int, samples: list[SampleInfo], options: PrepareOptions, layout: StoreLayout) -> dict:
     """Prepare ``samples`` (rows start..start+len) and write them as whole shards, then the
-    shard's marker. Returns the marker's content."""
+    shard's marker. Returns the marker's content.
+
+    A marker from an earlier attempt is removed first: a marker is only ever newer than
+    every shard file it vouches for (what resuming and finalising rely on)."""
     import zarr
 
+    marker_path = Path(layout.progress_dir) / f"shard-{shard:06d}.json"
+    marker_path.unlink(missing_ok=True)
     specs = layout.specs()
+    for spec in specs:  # an earlier attempt's file, perhaps damaged: zarr would read it to merge into
+        shard_file(layout.path, spec.name, 1 + len(spec.sample_shape), shard).unlink(missing_ok=True)
     rows = {spec.name: np.zeros((len(samples), *spec.sample_shape), dtype=spec.dtype) for spec in specs}
     skipped = []
     radar_points = 0
@@ -263,9 +280,18 @@ def write_shard(shard: int, start: int, samples: list[SampleInfo], options: Prep
     group = zarr.open_group(layout.path, mode="r+")
     for spec in specs:
         group[spec.name][start : start + len(samples)] = rows[spec.name]
-    marker = {"shard": shard, "start": start, "samples": len(samples), "skipped": skipped, "radar_points": radar_points}
-    _write_json_atomic(Path(layout.progress_dir) / f"shard-{shard:06d}.json", marker)
+    # zarr writes no chunk (and no shard file) for rows that are all fill value: the marker
+    # says how many rows of each array are not, so that a lost shard file is still detected
+    nonzero_rows = {spec.name: int(rows[spec.name].reshape(len(samples), -1).any(axis=1).sum()) for spec in specs}
+    marker = {"shard": shard, "start": start, "samples": len(samples), "skipped": skipped, "radar_points": radar_points,
+              "options_hash": options.options_hash(), "nonzero_rows": nonzero_rows}
+    _write_json_atomic(marker_path, marker)
     return marker
+
+
+def shard_file(store: str | Path, name: str, ndim: int, shard: int) -> Path:
+    """The file of shard ``shard`` of array ``name`` (zarr v3 default chunk keys: c/k/0/...)."""
+    return Path(store) / name / "c" / str(shard) / Path(*(["0"] * (ndim - 1)))
 
 
 def _write_json_atomic(path: Path, content: dict) -> None:
@@ -287,8 +313,14 @@ class PrepareSummary:
     seconds: float
     resumed_shards: int
     already_complete: bool = False
+    part: str | None = None  # "I/N" when only one part was prepared
+    part_shards: int = 0
 
     def line(self) -> str:
+        if self.part:
+            return (f"{self.split} part {self.part}: {self.part_shards} shards, {self.samples} samples "
+                    f"({self.resumed_shards} shards already there), {self.seconds:.1f} s -> {self.path}; once every part "
+                    f"has finished, run the same command with --finalize instead of --part to mark the store complete")
         state = "already complete" if self.already_complete else f"{self.seconds:.1f} s"
         return (f"{self.split}: {self.samples} samples, {len(self.skipped)} skipped, "
                 f"{self.bytes_on_disk / 1e6:.1f} MB on disk ({self.bytes_on_disk / max(self.samples, 1) / 1e6:.2f} MB/sample), "
@@ -389,8 +421,10 @@ def _existing_store_state(path: Path, options: PrepareOptions) -> str:
     if not path.exists():
         return "new"
     if options.overwrite:
-        shutil.rmtree(path)
+        # markers first: markers without their store would only be ignored, a store without
+        # its markers is merely redone
         shutil.rmtree(progress_path(options.out, options.split), ignore_errors=True)
+        shutil.rmtree(path)
         return "new"
     try:
         meta = read_car1_attrs(path)
@@ -404,8 +438,48 @@ def _existing_store_state(path: Path, options: PrepareOptions) -> str:
     return "complete" if meta.get("complete") else "resume"
 
 
+def _create_store_once(path: Path, layout: StoreLayout, options: PrepareOptions, attrs: dict) -> bool:
+    """Create the store's layout and attrs in a private sibling folder and rename it into
+    place: whichever part gets there first wins, atomically (rename(2) of a folder onto an
+    existing non-empty one fails). Returns False when another process won."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.creating-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    try:
+        create_store(tmp, layout.num_samples, layout.specs(), options.samples_per_shard, attrs)
+        os.rename(tmp, path)
+        return True
+    except OSError as err:
+        if err.errno not in (errno.EEXIST, errno.ENOTEMPTY) or not path.exists():
+            raise
+        return False
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def part_shards(num_shards: int, part: tuple[int, int] | None) -> list[int]:
+    """The shards part (I, N) writes: k with k % N == I (all of them without a part).
+    Round-robin rather than contiguous ranges: consecutive shards are neighbouring samples
+    of the same scenes, so every part gets a like mix of work."""
+    if part is None:
+        return list(range(num_shards))
+    i, n = part
+    return list(range(i, num_shards, n))
+
+
+def parse_part(text: str) -> tuple[int, int]:
+    """'I/N' -> (I, N), 0 <= I < N (Slurm: ``--part $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT``
+    with ``--array=0-(N-1)``)."""
+    try:
+        i, n = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise Car1InputError(f"--part {text}: give I/N, e.g. 0/4 for the first of 4 parts") from None
+    if not 0 <= i < n:
+        raise Car1InputError(f"--part {text}: I/N with 0 <= I < N (parts are numbered from 0)")
+    return i, n
+
+
 def prepare_split(index: NuScenesIndex, options: PrepareOptions) -> PrepareSummary:
-    """Write (or resume, or confirm) the store of one split."""
+    """Write (or resume, or confirm) the store of one split, or only ``options.part`` of it."""
     started = time.perf_counter()
     path = store_path(options.out, options.split)
     progress_dir = progress_path(options.out, options.split)
@@ -413,77 +487,125 @@ def prepare_split(index: NuScenesIndex, options: PrepareOptions) -> PrepareSumma
     state = _existing_store_state(path, options)
     layout = build_layout(index, options)
     if state == "complete":
-        meta = read_car1_attrs(path)
-        shutil.rmtree(progress_dir, ignore_errors=True)
-        return PrepareSummary(options.split, str(path), meta["num_valid"], meta["skipped"], directory_bytes(path),
-                              0.0, 0, already_complete=True)
-    if state == "new":
-        path.parent.mkdir(parents=True, exist_ok=True)
-        shutil.rmtree(progress_dir, ignore_errors=True)
-        create_store(path, layout.num_samples, layout.specs(), options.samples_per_shard, store_attrs(index, options, layout))
+        return _complete_summary(path, options)
+    if state == "new" and not _create_store_once(path, layout, options, store_attrs(index, options, layout)):
+        if _existing_store_state(path, options) == "complete":  # another part created it: same options?
+            return _complete_summary(path, options)
     progress_dir.mkdir(parents=True, exist_ok=True)
 
     per = options.samples_per_shard
-    shards = [(k, k * per) for k in range(-(-len(index) // per))]
-    done = {int(p.stem.split("-")[1]) for p in progress_dir.glob("shard-*.json")}
-    todo = [(k, start) for k, start in shards if k not in done]
-    resumed = len(shards) - len(todo)
-    bar = tqdm(total=len(index), initial=sum(min(per, len(index) - s) for k, s in shards if k in done),
-               desc=f"prepare {options.split}", unit="sample", disable=not options.progress, dynamic_ncols=True)
+    checker = ShardChecker(path, progress_dir)
+    mine = part_shards(checker.num_shards, options.part)
+    done = {k for k in mine if checker.problem(k) is None}
+    todo = [(k, k * per) for k in mine if k not in done]
+    samples_of = lambda k: min(per, len(index) - k * per)  # noqa: E731
+    desc = f"prepare {options.split}" + (f" part {options.part[0]}/{options.part[1]}" if options.part else "")
+    bar = tqdm(total=sum(samples_of(k) for k in mine), initial=sum(samples_of(k) for k in done),
+               desc=desc, unit="sample", disable=not options.progress, dynamic_ncols=True)
     try:
         _run_shards(todo, index, options, layout, bar, path)
     finally:
         bar.close()
+    if options.part is not None:
+        return PrepareSummary(options.split, str(path), sum(samples_of(k) for k in mine), [],
+                              directory_bytes(path), time.perf_counter() - started, len(done),
+                              part=f"{options.part[0]}/{options.part[1]}", part_shards=len(mine))
+    meta = finalize_store(path, progress_dir)
+    return PrepareSummary(options.split, str(path), meta["num_valid"], meta["skipped"], directory_bytes(path),
+                          time.perf_counter() - started, len(done))
 
-    markers = [json.loads(p.read_text()) for p in sorted(progress_dir.glob("shard-*.json"))]
-    skipped = [s for m in markers for s in m["skipped"]]
-    import zarr
 
-    group = zarr.open_group(str(path), mode="r+")
-    meta = dict(group.attrs["car1"])
-    meta.update(complete=True, skipped=skipped, num_valid=len(index) - len(skipped),
-                radar_points_total=int(sum(m["radar_points"] for m in markers)))
-    group.attrs["car1"] = meta  # one atomic write of zarr.json: the store is now complete
-    shutil.rmtree(progress_dir, ignore_errors=True)
-    return PrepareSummary(options.split, str(path), len(index) - len(skipped), skipped, directory_bytes(path),
-                          time.perf_counter() - started, resumed)
+def _complete_summary(path: Path, options: PrepareOptions) -> PrepareSummary:
+    meta = read_car1_attrs(path)
+    shutil.rmtree(progress_path(options.out, options.split), ignore_errors=True)
+    return PrepareSummary(options.split, str(path), meta["num_valid"], meta["skipped"], directory_bytes(path),
+                          0.0, 0, already_complete=True)
+
+
+# --------------------------------------------------------------------------- fail fast
+
+
+class PrepareAborted(Exception):
+    """A worker (or the writing process) failed for a reason other than bad input: a full
+    disk, no memory, a killed worker, a zarr write error. The message is one line; the
+    command line exits with ``exit_code``."""
+
+    exit_code = 3
+
+
+def _resumable(path: Path, options: PrepareOptions) -> str:
+    again = "run the same command again" + (" (the same --part)" if options.part else "")
+    return f"the partial store {path} is resumable: {again}"
+
+
+def _abort_error(err: BaseException, shard: int, path: Path, options: PrepareOptions) -> Exception:
+    """One clear line for whatever stopped shard ``shard``."""
+    if isinstance(err, SampleError):
+        return Car1InputError(f"{err}; {_resumable(path, options)} once the file is fixed or restored, "
+                              f"or pass --on-error skip to leave such samples out")
+    if isinstance(err, Car1InputError):
+        return Car1InputError(f"{err}; {_resumable(path, options)}")
+    if isinstance(err, cf.process.BrokenProcessPool):
+        what = ("a worker process died while preparing shards (killed by a signal: the out-of-memory killer? "
+                "try fewer --workers)")
+    elif isinstance(err, MemoryError):
+        what = f"out of memory preparing shard {shard} (try fewer --workers)"
+    elif isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):
+        where = f" writing {err.filename}" if err.filename else ""
+        what = f"disk full{where} while preparing shard {shard} (free space under {path.parent})"
+    elif isinstance(err, OSError):
+        what = f"{err.strerror or err} {err.filename or ''} while preparing shard {shard} (OSError {err.errno})".replace("  ", " ")
+    else:
+        what = f"{type(err).__name__} while preparing shard {shard}: {err}"
+    return PrepareAborted(f"{what}; queued shards were cancelled; {_resumable(path, options)}")
 
 
 def _run_shards(todo, index: NuScenesIndex, options: PrepareOptions, layout: StoreLayout, bar, path: Path) -> None:
+    """Write the shards ``todo`` [(k, start)]; the first error of any kind stops everything
+    at once (queued shards cancelled, running workers terminated: their shards have no
+    marker and are redone on resume) and is raised as one clear line."""
     per = options.samples_per_shard
-
-    def fail(err: SampleError):
-        return Car1InputError(f"{err}; the partial store {path} is resumable: fix or restore the file and run the same "
-                              f"command again, or pass --on-error skip to leave such samples out")
-
     if options.workers == 1 or len(todo) <= 1:
         _init_worker(None)
         for k, start in todo:
             try:
                 marker = write_shard(k, start, list(index.samples[start : start + per]), options, layout)
-            except SampleError as err:
-                raise fail(err) from None
+            except Exception as err:
+                raise _abort_error(err, k, path, options) from None
             bar.update(marker["samples"])
         return
-    context = mp.get_context("forkserver")
+    context = mp.get_context("forkserver")  # workers start from a clean interpreter: no devkit tables inherited
     with context.Manager() as manager:
         ticks = manager.Queue()
-        with cf.ProcessPoolExecutor(max_workers=min(options.workers, len(todo)), mp_context=context,
-                                    initializer=_init_worker, initargs=(ticks,)) as pool:
-            futures = [pool.submit(write_shard, k, start, list(index.samples[start : start + per]), options, layout)
-                       for k, start in todo]
-            pending = set(futures)
-            try:
-                while pending:
-                    finished, pending = cf.wait(pending, timeout=0.2, return_when=cf.FIRST_COMPLETED)
-                    _drain(ticks, bar)
-                    for future in finished:
-                        future.result()  # re-raises a worker's SampleError
-            except SampleError as err:
-                for future in pending:
-                    future.cancel()
-                raise fail(err) from None
+        pool = cf.ProcessPoolExecutor(max_workers=min(options.workers, len(todo)), mp_context=context,
+                                      initializer=_init_worker, initargs=(ticks,))
+        try:
+            shard_of = {pool.submit(write_shard, k, start, list(index.samples[start : start + per]), options, layout): k
+                        for k, start in todo}
+            pending = set(shard_of)
+            while pending:
+                finished, pending = cf.wait(pending, timeout=0.2, return_when=cf.FIRST_COMPLETED)
+                _drain(ticks, bar)
+                for future in finished:
+                    if future.exception() is not None:
+                        raise _abort_error(future.exception(), shard_of[future], path, options) from None
             _drain(ticks, bar)
+        except BaseException:
+            _stop_now(pool)
+            raise
+        pool.shutdown(wait=True)
+
+
+def _stop_now(pool: cf.ProcessPoolExecutor) -> None:
+    """Cancel the queued shards and end the running ones now, rather than letting
+    ``shutdown`` wait for every shard already handed to a worker."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive():
+            process.terminate()
+    for process in processes:
+        process.join(timeout=10)
 
 
 def _drain(ticks, bar) -> None:
@@ -492,25 +614,168 @@ def _drain(ticks, bar) -> None:
             bar.update(ticks.get_nowait())
         except queue.Empty:
             return
+        except (EOFError, OSError):  # the manager is gone (the parent is stopping)
+            return
+
+
+# --------------------------------------------------------------------------- present and whole
+
+_EMPTY = 2**64 - 1  # a shard index entry of a chunk zarr did not write (all fill value)
+
+
+class ShardChecker:
+    """Whether shard ``k`` (samples k*per .. k*per+per) of a store is present and whole in
+    every array: its marker exists, was written with the store's options and is consistent
+    (start, sample count, one entry per array), and each array's shard file exists whenever
+    the marker counts rows that are not all zero, its index's CRC32C verifies, it indexes at
+    least those rows, and every indexed chunk lies inside the file. (Each chunk's own CRC32C
+    is verified whenever it is read.)"""
+
+    def __init__(self, path: Path, progress_dir: Path):
+        import zarr
+
+        self.path, self.progress_dir = Path(path), Path(progress_dir)
+        self.meta = read_car1_attrs(path)
+        self.num_samples = int(self.meta["num_samples"])
+        self.per = int(self.meta["samples_per_shard"])
+        self.num_shards = -(-self.num_samples // self.per)
+        group = zarr.open_group(str(path), mode="r")
+        self.arrays = []
+        for name, member in group.members(max_depth=None):
+            if isinstance(member, zarr.Array):
+                shard_shape = tuple(member.shards or member.chunks)
+                if shard_shape[0] != self.per or tuple(shard_shape[1:]) != tuple(member.shape[1:]):
+                    raise RuntimeError(f"{path}/{name}: shards of shape {shard_shape}; prepare writes one whole "
+                                       f"shard of {self.per} samples per worker, so it needs ({self.per}, *row shape)")
+                inner = int(np.prod(shard_shape) // np.prod(member.chunks)) if member.shards else 0
+                self.arrays.append((name, member.ndim, inner))
+
+    def marker(self, k: int) -> dict | None:
+        try:
+            return json.loads((self.progress_dir / f"shard-{k:06d}.json").read_text())
+        except (OSError, ValueError):
+            return None
+
+    def problem(self, k: int) -> str | None:
+        """None when shard k is present and whole, else what is wrong."""
+        marker = self.marker(k)
+        rows = min(self.per, self.num_samples - k * self.per)
+        if marker is None:
+            return "no marker"
+        if (marker.get("options_hash") != self.meta["options_hash"] or marker.get("start") != k * self.per
+                or marker.get("samples") != rows
+                or set(marker.get("nonzero_rows", ())) != {name for name, _, _ in self.arrays}):
+            return "marker of another attempt"
+        for name, ndim, inner in self.arrays:
+            why = _shard_file_problem(shard_file(self.path, name, ndim, k), inner, marker["nonzero_rows"][name])
+            if why:
+                return f"{name}: {why}"
+        return None
+
+
+def _shard_file_problem(file: Path, inner: int, nonzero: int) -> str | None:
+    """What is wrong with one shard file holding ``nonzero`` rows that are not all zero."""
+    import google_crc32c
+
+    try:
+        raw = file.read_bytes() if not inner else None
+        size = file.stat().st_size
+    except FileNotFoundError:
+        return None if nonzero == 0 else f"{file} missing"
+    if not inner:  # unsharded: one chunk, CRC32C last
+        return None if google_crc32c.value(raw[:-4]) == int.from_bytes(raw[-4:], "little") else f"{file}: checksum mismatch"
+    n = 16 * inner + 4
+    if size < n:
+        return f"{file}: truncated"
+    with open(file, "rb") as f:
+        f.seek(size - n)
+        tail = f.read(n)
+    if google_crc32c.value(tail[:-4]) != int.from_bytes(tail[-4:], "little"):
+        return f"{file}: shard index checksum mismatch"
+    index = np.frombuffer(tail[:-4], dtype="<u8").reshape(inner, 2)
+    written = index[:, 0] != _EMPTY
+    if written.sum() < nonzero:
+        return f"{file}: {written.sum()} chunks, {nonzero} expected"
+    if (index[written].sum(axis=1) > size - n).any():
+        return f"{file}: a chunk lies beyond the end of the file"
+    return None
+
+
+def _shard_ranges(shards: list[int]) -> str:
+    """[1, 2, 3, 7] -> '1-3, 7'."""
+    out, run = [], []
+    for k in shards:
+        if run and k != run[-1] + 1:
+            out.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else str(run[0]))
+            run = []
+        run.append(k)
+    if run:
+        out.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else str(run[0]))
+    return ", ".join(out)
+
+
+def finalize_store(path: Path, progress_dir: Path) -> dict:
+    """Check that every shard of every array is present and whole (``ShardChecker``), then
+    mark the store complete (one atomic write of zarr.json) and drop the markers. Missing or
+    damaged shards: Car1InputError naming them."""
+    import zarr
+
+    checker = ShardChecker(path, progress_dir)
+    problems = {k: why for k in range(checker.num_shards) if (why := checker.problem(k))}
+    if problems:
+        first = next(iter(problems))
+        raise Car1InputError(
+            f"{path}: {len(problems)} of {checker.num_shards} shards missing or incomplete: "
+            f"{_shard_ranges(sorted(problems))} (shard k holds samples k*{checker.per}.. and belongs to part k mod N; "
+            f"shard {first}: {problems[first]}); run the parts that own them again, then --finalize")
+    markers = [checker.marker(k) for k in range(checker.num_shards)]
+    skipped = [s for m in markers for s in m["skipped"]]
+    group = zarr.open_group(str(path), mode="r+")
+    meta = dict(group.attrs["car1"])
+    meta.update(complete=True, skipped=skipped, num_valid=checker.num_samples - len(skipped),
+                radar_points_total=int(sum(m["radar_points"] for m in markers)))
+    group.attrs["car1"] = meta  # zarr writes zarr.json to a temporary file and renames it: atomic
+    shutil.rmtree(progress_dir, ignore_errors=True)
+    return meta
+
+
+def finalize_split(options: PrepareOptions) -> PrepareSummary:
+    """``car1 prepare ... --finalize``: no devkit, no preparing; the store of every part
+    checked and marked complete."""
+    started = time.perf_counter()
+    path = store_path(options.out, options.split)
+    state = _existing_store_state(path, options)
+    if state == "new":
+        raise Car1InputError(f"{path}: no store to finalize; run the parts first (car1 prepare ... --part I/N)")
+    if state == "complete":
+        return _complete_summary(path, options)
+    meta = finalize_store(path, progress_path(options.out, options.split))
+    return PrepareSummary(options.split, str(path), meta["num_valid"], meta["skipped"], directory_bytes(path),
+                          time.perf_counter() - started, 0)
 
 
 def prepare(options: PrepareOptions, splits: list[str] | None = None) -> list[PrepareSummary]:
-    """Prepare each split of ``options.split`` (comma-separated): the devkit is opened once."""
+    """Prepare each split of ``options.split`` (comma-separated): the devkit is opened once,
+    and let go before any worker starts."""
     options.validate()
     names = splits or [s.strip() for s in options.split.split(",") if s.strip()]
     if not names:
         raise Car1InputError("--split: give at least one split name")
+    per_split = [PrepareOptions(**{**asdict(options), "split": name}) for name in names]
+    if options.finalize:
+        return [finalize_split(split_options) for split_options in per_split]
+    indexes = _build_indexes(options, names)
+    return [prepare_split(index, split_options) for index, split_options in zip(indexes, per_split)]
+
+
+def _build_indexes(options: PrepareOptions, names: list[str]) -> list[NuScenesIndex]:
+    """The plain-data index of each split. The devkit (about 13 GB for trainval) lives only in
+    this function's frame: it is gone when this returns, before any worker starts."""
     nusc = open_nuscenes(options.dataroot, options.version)
     known = {c["name"] for c in nusc.category}
     unknown = sorted(set(options.vehicle_categories or ()) - known)
     if unknown:
         raise Car1InputError(f"--vehicle-categories: {', '.join(unknown)} not in this dataroot's category table "
                              f"(known: {', '.join(sorted(known))})")
-    indexes = [build_index(options.dataroot, options.version, name, radar_sweeps=options.radar_sweeps,
-                           limit=options.limit, progress=options.progress, nusc=nusc) for name in names]
-    del nusc  # workers never see it; free the devkit's tables before forking workers
-    summaries = []
-    for name, index in zip(names, indexes):
-        split_options = PrepareOptions(**{**asdict(options), "split": name})
-        summaries.append(prepare_split(index, split_options))
-    return summaries
+    return [build_index(options.dataroot, options.version, name, radar_sweeps=options.radar_sweeps,
+                        limit=options.limit, progress=options.progress, nusc=nusc) for name in names]

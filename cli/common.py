@@ -13,10 +13,10 @@ from car1_data.radar_pcd import RadarPcdError
 F = TypeVar("F", bound=Callable)
 
 
-def fail(message: str) -> "typer.Exit":
-    """Print one error line and return an Exit(2) to raise."""
+def fail(message: str, code: int = 2) -> "typer.Exit":
+    """Print one error line and return an Exit(code) to raise (2: bad input)."""
     print(f"car1: error: {message}", file=sys.stderr)
-    return typer.Exit(code=2)
+    return typer.Exit(code=code)
 
 
 def input_errors_exit_2(func: F) -> F:

@@ -1,14 +1,15 @@
 """``car1 prepare``: nuScenes dataroot -> one sharded zarr store per split."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
+from typing import Optional
 
 import typer
 
-from car1_data.prepare import PrepareOptions, prepare
+from car1_data.cpus import usable_cpus
+from car1_data.prepare import PrepareAborted, PrepareOptions, parse_part, prepare
 from cli.app import app
-from cli.common import input_errors_exit_2
+from cli.common import fail, input_errors_exit_2
 
 
 @app.command("prepare")
@@ -24,25 +25,36 @@ def prepare_command(
     image_scale: float = typer.Option(0.625, "--image-scale", help="Stored image size relative to 1600x900 (0.625 = 1000x562, the top of CaR1's zoom range)."),
     jpeg_quality: int = typer.Option(95, "--jpeg-quality", help="JPEG quality of stored images."),
     samples_per_shard: int = typer.Option(32, "--samples-per-shard", help="Samples per shard file (one worker writes a whole shard)."),
-    workers: int = typer.Option(os.cpu_count() or 1, "--workers", help="Worker processes (default: cores)."),
+    workers: Optional[int] = typer.Option(None, "--workers", help="Worker processes (default: the CPUs this process may use: scheduler affinity and cgroup quota)."),
     on_error: str = typer.Option("fail", "--on-error", help="fail: stop at a bad file (store stays resumable); skip: leave the sample out and list it."),
     missing_sweeps: str = typer.Option("fail", "--missing-sweeps", help="fail: stop at a missing radar sweep file; skip: use the sweeps that exist."),
     limit: int = typer.Option(None, "--limit", help="Only the first N samples of each split."),
     vehicle_categories: str = typer.Option(None, "--vehicle-categories", help="Comma-separated nuScenes categories that count as vehicles (default: every vehicle.* category)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store (complete, partial or with other options)."),
+    part: Optional[str] = typer.Option(None, "--part", help="I/N: prepare only the shards k with k % N == I (parts numbered from 0), e.g. one per Slurm array task on a shared filesystem; then --finalize."),
+    finalize: bool = typer.Option(False, "--finalize", help="After every --part has finished: check that every shard of every array is present and whole, and mark the store complete (no devkit, no preparing)."),
 ) -> None:
     """Accumulate radar sweeps, rasterise BEV labels, store images and calibration into OUT/<split>.zarr.
 
-    Interrupted? Run the same command again: finished shards are kept.
+    Interrupted? Run the same command again: finished shards are kept. Exit codes: 2 bad
+    input (a file or option, named), 3 the machine failed (disk full, out of memory, a
+    killed worker), 130 interrupted; the store stays resumable in every case.
     """
     options = PrepareOptions(
         dataroot=str(dataroot), version=version, split=split, out=str(out), radar_sweeps=radar_sweeps,
         radar_min_distance=radar_min_distance, object_motion_compensation=object_motion_compensation,
-        image_scale=image_scale, jpeg_quality=jpeg_quality, samples_per_shard=samples_per_shard, workers=workers,
-        on_error=on_error, missing_sweeps=missing_sweeps, limit=limit, overwrite=overwrite,
+        image_scale=image_scale, jpeg_quality=jpeg_quality, samples_per_shard=samples_per_shard,
+        workers=workers if workers is not None else usable_cpus(), on_error=on_error, missing_sweeps=missing_sweeps,
+        limit=limit, overwrite=overwrite, part=parse_part(part) if part else None, finalize=finalize,
         vehicle_categories=tuple(c.strip() for c in vehicle_categories.split(",") if c.strip()) if vehicle_categories else None,
     )
-    for summary in prepare(options):
+    try:
+        summaries = prepare(options)
+    except PrepareAborted as err:
+        raise fail(str(err), err.exit_code) from None
+    except KeyboardInterrupt:
+        raise fail("interrupted; the partial store is resumable: run the same command again", 130) from None
+    for summary in summaries:
         print(summary.line())
         for item in summary.skipped:
             print(f"  skipped sample {item['token']}: {item['error']}")
