@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import errno
+import gc
 import hashlib
 import json
 import multiprocessing as mp
@@ -765,12 +766,16 @@ def prepare(options: PrepareOptions, splits: list[str] | None = None) -> list[Pr
     if options.finalize:
         return [finalize_split(split_options) for split_options in per_split]
     indexes = _build_indexes(options, names)
+    # the devkit refers to itself (NuScenes.explorer holds it): dropping the last name does not
+    # free it, only the cycle collector does, and with millions of long-lived table rows that
+    # may not run for the whole job. Collect now, before any worker starts.
+    gc.collect()
     return [prepare_split(index, split_options) for index, split_options in zip(indexes, per_split)]
 
 
 def _build_indexes(options: PrepareOptions, names: list[str]) -> list[NuScenesIndex]:
     """The plain-data index of each split. The devkit (about 13 GB for trainval) lives only in
-    this function's frame: it is gone when this returns, before any worker starts."""
+    this function's frame: nothing returned refers to it."""
     nusc = open_nuscenes(options.dataroot, options.version)
     known = {c["name"] for c in nusc.category}
     unknown = sorted(set(options.vehicle_categories or ()) - known)

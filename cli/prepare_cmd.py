@@ -1,6 +1,7 @@
 """``car1 prepare``: nuScenes dataroot -> one sharded zarr store per split."""
 from __future__ import annotations
 
+import errno
 from pathlib import Path
 from typing import Optional
 
@@ -52,6 +53,10 @@ def prepare_command(
         summaries = prepare(options)
     except PrepareAborted as err:
         raise fail(str(err), err.exit_code) from None
+    except OSError as err:  # the command's own writes (creating the store, finalising) on a full disk
+        if err.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        raise fail(f"disk full writing {err.filename or out}; free space and run the same command again", 3) from None
     except KeyboardInterrupt:
         raise fail("interrupted; the partial store is resumable: run the same command again", 130) from None
     for summary in summaries:

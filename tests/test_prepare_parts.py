@@ -100,7 +100,7 @@ def reference(synth_world, tmp_path_factory) -> Path:
         return nusc
 
     def checked_run_shards(*args, **kwargs):
-        alive.append(refs[0]() is not None)  # without a gc pass: not even a cycle keeps it
+        alive.append(refs[0]() is not None)  # no gc pass here: prepare itself must have freed it
         return run_shards(*args, **kwargs)
 
     with pytest.MonkeyPatch.context() as patch:
@@ -157,8 +157,8 @@ def test_worker_failures_stop_at_once_then_resume(synth_world, reference, tmp_pa
         record = tmp_path / f"record-{fail}"
         record.mkdir()
         done_before = _markers(out)
-        # every other shard takes 1 s: far longer than the command needs to react
-        spec = {"record": str(record), "fail_shard": shard, "fail": fail, "sleep": 1.0}
+        # every other shard takes 0.6 s more: longer than the command needs to react
+        spec = {"record": str(record), "fail_shard": shard, "fail": fail, "sleep": 0.6}
         rc, _, err = _finish(_cli(args, subprocess_env(tmp_path, REPO, spec)))
         lines = [line for line in err.splitlines() if "car1: error:" in line]
         assert rc == 3 and len(lines) == 1 and "Traceback" not in err, err

@@ -1,0 +1,210 @@
+"""How indexing and preparing grow with the dataroot, projected to v1.0-trainval.
+
+Synthetic worlds (``car1 synth``, 7-sweep radar histories, 1600x900 cameras) of growing size,
+each measured in fresh processes:
+
+- index: the devkit opened and ``build_index`` run for every sample (what ``car1 prepare``
+  does before any worker starts): wall time and peak RSS; the RSS left once the devkit is
+  dropped; the pickled size of the plain-data index (what the parent keeps, and what the
+  workers receive shard by shard).
+- prepare: the whole ``car1 prepare`` command (``--image-scale 0.25`` to keep it short:
+  image work is per sample and measured by bench_prepare), with the RSS of every process of
+  the command polled: the command itself, the largest worker, all together.
+
+Each quantity is fitted as a + b * samples (least squares) and projected to v1.0-trainval's
+34,149 samples. Run: ``.venv/bin/python -m bench.bench_prepare_scale``; results go to
+docs/benchmarks.md.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.report import machine_line, write_section
+
+REPO = Path(__file__).resolve().parents[1]
+TRAINVAL_SAMPLES = 34_149
+SCENES = (1, 3, 9)
+SAMPLES_PER_SCENE = 8
+WORKERS = 2
+IMAGE_SCALE = 0.25
+
+_INDEX_PROBE = r"""
+import gc, json, pickle, sys, time
+from car1_data.nuscenes_index import build_index, open_nuscenes
+
+def status(key):
+    for line in open("/proc/self/status"):
+        if line.startswith(key):
+            return int(line.split()[1]) * 1024
+
+dataroot, version = sys.argv[1], sys.argv[2]
+before = status("VmRSS:")
+t0 = time.perf_counter()
+nusc = open_nuscenes(dataroot, version)
+t1 = time.perf_counter()
+rows = {name: len(getattr(nusc, name)) for name in ("sample", "sample_data", "sample_annotation", "ego_pose")}
+devkit_peak = status("VmHWM:")
+index = build_index(dataroot, version, "all", radar_sweeps=7, progress=False, nusc=nusc)
+t2 = time.perf_counter()
+del nusc
+gc.collect()
+print(json.dumps({"samples": len(index), "open_s": t1 - t0, "index_s": t2 - t1, "rss_start": before,
+                  "devkit_peak": devkit_peak, "index_peak": status("VmHWM:"), "rss_after_del": status("VmRSS:"),
+                  "index_bytes": len(pickle.dumps(index)), "rows": rows}))
+"""
+
+
+def _rss(pid: int) -> int:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
+def _descendants(root: int) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(entry))
+    out, todo = [], [root]
+    while todo:
+        pid = todo.pop()
+        out.append(pid)
+        todo.extend(children.get(pid, []))
+    return out
+
+
+def run_polled(cmd: list[str], env: dict) -> dict:
+    """Run ``cmd``; poll the RSS of it and all its descendants every 0.1 s."""
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+    peak = {"command": 0, "worker": 0, "total": 0}
+
+    def poll():
+        while p.poll() is None:
+            pids = _descendants(p.pid)
+            sizes = {pid: _rss(pid) for pid in pids}
+            peak["command"] = max(peak["command"], sizes.get(p.pid, 0))
+            peak["worker"] = max([peak["worker"]] + [v for k, v in sizes.items() if k != p.pid])
+            peak["total"] = max(peak["total"], sum(sizes.values()))
+            time.sleep(0.1)
+
+    thread = threading.Thread(target=poll, daemon=True)
+    started = time.perf_counter()
+    thread.start()
+    out, err = p.communicate()
+    thread.join()
+    if p.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed: {err[-2000:]}")
+    return {**peak, "wall_s": time.perf_counter() - started, "stdout": out}
+
+
+def fit(samples: list[int], values: list[float]) -> tuple[float, float]:
+    """a + b * samples, least squares."""
+    b, a = np.polyfit(np.asarray(samples, float), np.asarray(values, float), 1)
+    return float(a), float(b)
+
+
+def measure(work: Path, scenes: int, env: dict) -> dict:
+    world = work / f"world-{scenes}"
+    cmd = [sys.executable, "-m", "cli", "synth", "--out", str(world), "--seed", "3", "--scenes", str(scenes),
+           "--samples", str(SAMPLES_PER_SCENE), "--objects", "30", "--workers", str(WORKERS)]
+    subprocess.run(cmd, check=True, capture_output=True, env=env, cwd=REPO)
+    probe = subprocess.run([sys.executable, "-c", _INDEX_PROBE, str(world), "v1.0-trainval"], check=True,
+                           capture_output=True, text=True, env=env, cwd=REPO)
+    index = json.loads(probe.stdout.strip().splitlines()[-1])
+    out = work / f"out-{scenes}"
+    prep = run_polled([sys.executable, "-m", "cli", "prepare", "--dataroot", str(world), "--version", "v1.0-trainval",
+                       "--split", "all", "--out", str(out), "--workers", str(WORKERS), "--image-scale", str(IMAGE_SCALE)],
+                      env)
+    # "all: N samples, ..., X s -> path": the command's own time for preparing (after indexing)
+    prepare_s = float(prep["stdout"].split(" s -> ")[0].rsplit(", ", 1)[1])
+    shutil.rmtree(world, ignore_errors=True)
+    shutil.rmtree(out, ignore_errors=True)
+    return {"scenes": scenes, **index, "prepare": {k: v for k, v in prep.items() if k != "stdout"}, "prepare_s": prepare_s}
+
+
+def main() -> None:
+    work = Path(tempfile.mkdtemp(prefix="car1-bench-scale-"))
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    try:
+        results = []
+        for scenes in SCENES:
+            results.append(measure(work, scenes, env))
+            print(json.dumps(results[-1]), flush=True)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    n = [r["samples"] for r in results]
+    gb, mb = 1e9, 1e6
+    series = {
+        "devkit open (s)": ([r["open_s"] for r in results], 1, "{:.2f}"),
+        "build_index (s)": ([r["index_s"] for r in results], 1, "{:.2f}"),
+        "devkit peak RSS (GB)": ([r["devkit_peak"] - r["rss_start"] for r in results], gb, "{:.3f}"),
+        "indexing peak RSS (GB)": ([r["index_peak"] - r["rss_start"] for r in results], gb, "{:.3f}"),
+        "RSS after the devkit is dropped (GB)": ([r["rss_after_del"] - r["rss_start"] for r in results], gb, "{:.3f}"),
+        "pickled index (MB)": ([r["index_bytes"] for r in results], mb, "{:.2f}"),
+        f"prepare, {WORKERS} workers (s)": ([r["prepare_s"] for r in results], 1, "{:.1f}"),
+        "prepare command peak RSS (GB)": ([r["prepare"]["command"] for r in results], gb, "{:.3f}"),
+        "largest worker peak RSS (GB)": ([r["prepare"]["worker"] for r in results], gb, "{:.3f}"),
+        "all processes peak RSS (GB)": ([r["prepare"]["total"] for r in results], gb, "{:.3f}"),
+    }
+    head = " | ".join(f"{s} samples" for s in n)
+    lines = [
+        "## car1 prepare as the dataroot grows, projected to v1.0-trainval",
+        "",
+        f"`bench/bench_prepare_scale.py`: synthetic worlds (`car1 synth`, {SAMPLES_PER_SCENE} samples per scene, 7-sweep "
+        f"radar, 6 cameras at 1600x900) of {', '.join(map(str, SCENES))} scenes, every sample (`--split all`), each stage in "
+        f"fresh processes. Index: devkit opened + `build_index`, RSS above the interpreter's start. Prepare: the whole "
+        f"command with `--workers {WORKERS} --image-scale {IMAGE_SCALE}`, RSS of its processes polled every 0.1 s. "
+        f"Projection: a + b x samples fitted to the three worlds, at {TRAINVAL_SAMPLES:,} samples. {machine_line()}.",
+        "",
+        f"| quantity | {head} | per 1,000 samples (b) | projected to v1.0-trainval |",
+        "| --- | " + " | ".join("---" for _ in n) + " | --- | --- |",
+    ]
+    projected = {}
+    for name, (values, unit, form) in series.items():
+        a, b = fit(n, values)
+        projected[name] = (a + b * TRAINVAL_SAMPLES) / unit
+        cells = " | ".join(form.format(v / unit) for v in values)
+        lines.append(f"| {name} | {cells} | {form.format(b * 1000 / unit)} | {form.format(projected[name])} |")
+    seconds_per_sample = fit(n, [r["prepare_s"] for r in results])[1]
+    rows = results[-1]["rows"]
+    per = {k: v / results[-1]["samples"] for k, v in rows.items()}
+    lines += [
+        "",
+        f"Table rows per sample in the largest world: sample_data {per['sample_data']:.0f}, sample_annotation "
+        f"{per['sample_annotation']:.1f}, ego_pose {per['ego_pose']:.0f}. The devkit's RSS grows with its tables, so "
+        "the projection holds for trainval only as far as its rows per sample are alike; the devkit's own measured "
+        "figure for trainval is about 13.3 GB and 41 s (../shared/reference-facts.md). What matters for car1: the "
+        "devkit lives only while the index is built (`_build_indexes`) and is gone before the first shard starts "
+        "(tests/test_prepare_parts.py checks it with a weak reference, and that no worker holds a NuScenes object); "
+        "workers start from a forkserver, so they never inherit its pages. While shards are written the command "
+        "holds only the plain-data index, and a worker's memory does not grow with the dataroot: it holds one shard.",
+        f"Prepare time grows linearly, at {seconds_per_sample:.2f} s per "
+        f"sample with {WORKERS} workers at --image-scale {IMAGE_SCALE} here; the default image work costs more per "
+        "sample (bench_prepare gives the per-worker rate at the defaults).",
+    ]
+    write_section("prepare-scale", "\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
