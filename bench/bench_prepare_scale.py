@@ -37,10 +37,13 @@ SCENES = (1, 3, 9)
 SAMPLES_PER_SCENE = 8
 WORKERS = 2
 IMAGE_SCALE = 0.25
+SAMPLES_PER_SHARD = 4  # several shards even in the smallest world, so the workers run
 
 _INDEX_PROBE = r"""
 import gc, json, pickle, sys, time
+from nuscenes.nuscenes import NuScenes  # imported before the clock and the RSS baseline start
 from car1_data.nuscenes_index import build_index, open_nuscenes
+from car1_data.prepare import release_freed_memory
 
 def status(key):
     for line in open("/proc/self/status"):
@@ -58,8 +61,10 @@ index = build_index(dataroot, version, "all", radar_sweeps=7, progress=False, nu
 t2 = time.perf_counter()
 del nusc
 gc.collect()
-print(json.dumps({"samples": len(index), "open_s": t1 - t0, "index_s": t2 - t1, "rss_start": before,
-                  "devkit_peak": devkit_peak, "index_peak": status("VmHWM:"), "rss_after_del": status("VmRSS:"),
+after_del = status("VmRSS:")
+release_freed_memory()
+print(json.dumps({"rss_after_trim": status("VmRSS:"), "samples": len(index), "open_s": t1 - t0, "index_s": t2 - t1, "rss_start": before,
+                  "devkit_peak": devkit_peak, "index_peak": status("VmHWM:"), "rss_after_del": after_del,
                   "index_bytes": len(pickle.dumps(index)), "rows": rows}))
 """
 
@@ -96,7 +101,7 @@ def _descendants(root: int) -> list[int]:
 def run_polled(cmd: list[str], env: dict) -> dict:
     """Run ``cmd``; poll the RSS of it and all its descendants every 0.1 s."""
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
-    peak = {"command": 0, "worker": 0, "total": 0}
+    peak = {"command": 0, "worker": 0, "total": 0, "command_with_workers": 0}
 
     def poll():
         while p.poll() is None:
@@ -105,6 +110,8 @@ def run_polled(cmd: list[str], env: dict) -> dict:
             peak["command"] = max(peak["command"], sizes.get(p.pid, 0))
             peak["worker"] = max([peak["worker"]] + [v for k, v in sizes.items() if k != p.pid])
             peak["total"] = max(peak["total"], sum(sizes.values()))
+            if len(pids) > 2:  # the forkserver and its workers exist: indexing is over
+                peak["command_with_workers"] = max(peak["command_with_workers"], sizes.get(p.pid, 0))
             time.sleep(0.1)
 
     thread = threading.Thread(target=poll, daemon=True)
@@ -133,7 +140,8 @@ def measure(work: Path, scenes: int, env: dict) -> dict:
     index = json.loads(probe.stdout.strip().splitlines()[-1])
     out = work / f"out-{scenes}"
     prep = run_polled([sys.executable, "-m", "cli", "prepare", "--dataroot", str(world), "--version", "v1.0-trainval",
-                       "--split", "all", "--out", str(out), "--workers", str(WORKERS), "--image-scale", str(IMAGE_SCALE)],
+                       "--split", "all", "--out", str(out), "--workers", str(WORKERS), "--image-scale", str(IMAGE_SCALE),
+                       "--samples-per-shard", str(SAMPLES_PER_SHARD)],
                       env)
     # "all: N samples, ..., X s -> path": the command's own time for preparing (after indexing)
     prepare_s = float(prep["stdout"].split(" s -> ")[0].rsplit(", ", 1)[1])
@@ -144,6 +152,7 @@ def measure(work: Path, scenes: int, env: dict) -> dict:
 
 def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="car1-bench-scale-"))
+    load_before = os.getloadavg()[0]
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
     try:
         results = []
@@ -153,16 +162,19 @@ def main() -> None:
     finally:
         shutil.rmtree(work, ignore_errors=True)
     n = [r["samples"] for r in results]
+    load = f"load average {load_before:.1f} at the start, {os.getloadavg()[0]:.1f} at the end"
     gb, mb = 1e9, 1e6
     series = {
         "devkit open (s)": ([r["open_s"] for r in results], 1, "{:.2f}"),
         "build_index (s)": ([r["index_s"] for r in results], 1, "{:.2f}"),
         "devkit peak RSS (GB)": ([r["devkit_peak"] - r["rss_start"] for r in results], gb, "{:.3f}"),
         "indexing peak RSS (GB)": ([r["index_peak"] - r["rss_start"] for r in results], gb, "{:.3f}"),
-        "RSS after the devkit is dropped (GB)": ([r["rss_after_del"] - r["rss_start"] for r in results], gb, "{:.3f}"),
+        "RSS after the devkit is collected (GB)": ([r["rss_after_del"] - r["rss_start"] for r in results], gb, "{:.3f}"),
+        "RSS after malloc_trim too, as prepare does (GB)": ([r["rss_after_trim"] - r["rss_start"] for r in results], gb, "{:.3f}"),
         "pickled index (MB)": ([r["index_bytes"] for r in results], mb, "{:.2f}"),
         f"prepare, {WORKERS} workers (s)": ([r["prepare_s"] for r in results], 1, "{:.1f}"),
         "prepare command peak RSS (GB)": ([r["prepare"]["command"] for r in results], gb, "{:.3f}"),
+        "prepare command RSS while workers run (GB)": ([r["prepare"]["command_with_workers"] for r in results], gb, "{:.3f}"),
         "largest worker peak RSS (GB)": ([r["prepare"]["worker"] for r in results], gb, "{:.3f}"),
         "all processes peak RSS (GB)": ([r["prepare"]["total"] for r in results], gb, "{:.3f}"),
     }
@@ -173,8 +185,10 @@ def main() -> None:
         f"`bench/bench_prepare_scale.py`: synthetic worlds (`car1 synth`, {SAMPLES_PER_SCENE} samples per scene, 7-sweep "
         f"radar, 6 cameras at 1600x900) of {', '.join(map(str, SCENES))} scenes, every sample (`--split all`), each stage in "
         f"fresh processes. Index: devkit opened + `build_index`, RSS above the interpreter's start. Prepare: the whole "
-        f"command with `--workers {WORKERS} --image-scale {IMAGE_SCALE}`, RSS of its processes polled every 0.1 s. "
-        f"Projection: a + b x samples fitted to the three worlds, at {TRAINVAL_SAMPLES:,} samples. {machine_line()}.",
+        f"command with `--workers {WORKERS} --image-scale {IMAGE_SCALE} --samples-per-shard {SAMPLES_PER_SHARD}`, RSS of its processes polled every 0.1 s. "
+        f"Projection: a + b x samples fitted to the three worlds, at {TRAINVAL_SAMPLES:,} samples; the small worlds "
+        f"make the memory slopes rough (a few MB of growth, extrapolated 500-fold). {machine_line()}, {load} "
+        f"(a machine shared with other jobs: times are upper bounds).",
         "",
         f"| quantity | {head} | per 1,000 samples (b) | projected to v1.0-trainval |",
         "| --- | " + " | ".join("---" for _ in n) + " | --- | --- |",
@@ -184,7 +198,10 @@ def main() -> None:
         a, b = fit(n, values)
         projected[name] = (a + b * TRAINVAL_SAMPLES) / unit
         cells = " | ".join(form.format(v / unit) for v in values)
-        lines.append(f"| {name} | {cells} | {form.format(b * 1000 / unit)} | {form.format(projected[name])} |")
+        if name.startswith("largest worker"):  # holds one shard: its size does not depend on the dataroot
+            lines.append(f"| {name} | {cells} | (one shard each) | not projected: {form.format(max(values) / unit)} measured |")
+        else:
+            lines.append(f"| {name} | {cells} | {form.format(b * 1000 / unit)} | {form.format(projected[name])} |")
     seconds_per_sample = fit(n, [r["prepare_s"] for r in results])[1]
     rows = results[-1]["rows"]
     per = {k: v / results[-1]["samples"] for k, v in rows.items()}

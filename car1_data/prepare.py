@@ -11,6 +11,7 @@ the store's attrs; a partial store with other options is refused unless --overwr
 from __future__ import annotations
 
 import concurrent.futures as cf
+import ctypes
 import errno
 import gc
 import hashlib
@@ -260,8 +261,11 @@ def write_shard(shard: int, start: int, samples: list[SampleInfo], options: Prep
     marker_path = Path(layout.progress_dir) / f"shard-{shard:06d}.json"
     marker_path.unlink(missing_ok=True)
     specs = layout.specs()
-    for spec in specs:  # an earlier attempt's file, perhaps damaged: zarr would read it to merge into
-        shard_file(layout.path, spec.name, 1 + len(spec.sample_shape), shard).unlink(missing_ok=True)
+    for spec in specs:  # an earlier attempt's file (perhaps damaged: zarr would read it to merge
+        # into) and the temporary files of a writer killed mid-write (zarr writes NAME.<hex>.partial)
+        file = shard_file(layout.path, spec.name, 1 + len(spec.sample_shape), shard)
+        for stale in [file, *file.parent.glob(f"{file.name}.*.partial")]:
+            stale.unlink(missing_ok=True)
     rows = {spec.name: np.zeros((len(samples), *spec.sample_shape), dtype=spec.dtype) for spec in specs}
     skipped = []
     radar_points = 0
@@ -766,11 +770,22 @@ def prepare(options: PrepareOptions, splits: list[str] | None = None) -> list[Pr
     if options.finalize:
         return [finalize_split(split_options) for split_options in per_split]
     indexes = _build_indexes(options, names)
-    # the devkit refers to itself (NuScenes.explorer holds it): dropping the last name does not
-    # free it, only the cycle collector does, and with millions of long-lived table rows that
-    # may not run for the whole job. Collect now, before any worker starts.
-    gc.collect()
+    release_freed_memory()
     return [prepare_split(index, split_options) for index, split_options in zip(indexes, per_split)]
+
+
+def release_freed_memory() -> None:
+    """Free the devkit now, and give its pages back to the system, before any worker starts.
+
+    The devkit refers to itself (NuScenes.explorer holds it): dropping the last name does not
+    free it, only the cycle collector does, and with millions of long-lived table rows that
+    may not run for the whole job. Freed, its memory would still count against the process
+    (glibc keeps freed heap pages for reuse): malloc_trim returns them."""
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc: the memory is free for this process only
+        pass
 
 
 def _build_indexes(options: PrepareOptions, names: list[str]) -> list[NuScenesIndex]:

@@ -258,11 +258,14 @@ def test_three_concurrent_parts_kill_9_then_finalize_equal_single_run(synth_worl
 
 def test_finalize_detects_a_lost_or_damaged_shard_file(synth_world, reference, tmp_path):
     """Markers present, but a shard file deleted or its index corrupted: finalize refuses,
-    naming the shard and the file; the same command (no part) then redoes only that shard."""
+    naming the shard and the file; the same command (no part) then redoes only those shards
+    (and drops a killed writer's temporary file)."""
     out = tmp_path / "out"
     prepare(_options(synth_world, out, part=(0, 1)))  # every shard, not finalised
     lost = out / "train.zarr" / "radar" / "points" / "c" / "3" / "0" / "0"
     lost.unlink()
+    leftover = lost.with_name("0.0123abcd.partial")  # what zarr leaves of a writer killed mid-file
+    leftover.write_bytes(b"half a shard")
     damaged = out / "train.zarr" / "camera" / "jpeg" / "c" / "6" / "0" / "0"
     blob = bytearray(damaged.read_bytes())
     blob[-10] ^= 0xFF
@@ -272,5 +275,5 @@ def test_finalize_detects_a_lost_or_damaged_shard_file(synth_world, reference, t
     checker = prepare_module.ShardChecker(out / "train.zarr", progress_path(out, "train"))
     assert "shard index checksum mismatch" in checker.problem(6)
     [summary] = prepare(_options(synth_world, out))
-    assert summary.resumed_shards == SHARDS - 2
+    assert summary.resumed_shards == SHARDS - 2 and not leftover.exists()
     _assert_stores_equal(reference, out / "train.zarr")
