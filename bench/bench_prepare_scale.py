@@ -151,6 +151,11 @@ def measure(work: Path, scenes: int, env: dict) -> dict:
 
 
 def main() -> None:
+    """Measure every world, or (``--report LOG``) write the section again from the JSON lines
+    an earlier run printed."""
+    if len(sys.argv) == 3 and sys.argv[1] == "--report":
+        rows = [json.loads(line) for line in Path(sys.argv[2]).read_text().splitlines() if line.startswith("{")]
+        return report(rows[:-1], rows[-1]["load"])
     work = Path(tempfile.mkdtemp(prefix="car1-bench-scale-"))
     load_before = os.getloadavg()[0]
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
@@ -161,8 +166,13 @@ def main() -> None:
             print(json.dumps(results[-1]), flush=True)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    n = [r["samples"] for r in results]
     load = f"load average {load_before:.1f} at the start, {os.getloadavg()[0]:.1f} at the end"
+    print(json.dumps({"load": load}), flush=True)
+    report(results, load)
+
+
+def report(results: list[dict], load: str) -> None:
+    n = [r["samples"] for r in results]
     gb, mb = 1e9, 1e6
     series = {
         "devkit open (s)": ([r["open_s"] for r in results], 1, "{:.2f}"),
@@ -210,14 +220,23 @@ def main() -> None:
         f"Table rows per sample in the largest world: sample_data {per['sample_data']:.0f}, sample_annotation "
         f"{per['sample_annotation']:.1f}, ego_pose {per['ego_pose']:.0f}. The devkit's RSS grows with its tables, so "
         "the projection holds for trainval only as far as its rows per sample are alike; the devkit's own measured "
-        "figure for trainval is about 13.3 GB and 41 s (../shared/reference-facts.md). What matters for car1: the "
-        "devkit lives only while the index is built (`_build_indexes`) and is gone before the first shard starts "
-        "(tests/test_prepare_parts.py checks it with a weak reference, and that no worker holds a NuScenes object); "
-        "workers start from a forkserver, so they never inherit its pages. While shards are written the command "
-        "holds only the plain-data index, and a worker's memory does not grow with the dataroot: it holds one shard.",
-        f"Prepare time grows linearly, at {seconds_per_sample:.2f} s per "
-        f"sample with {WORKERS} workers at --image-scale {IMAGE_SCALE} here; the default image work costs more per "
-        "sample (bench_prepare gives the per-worker rate at the defaults).",
+        f"figure for trainval is about 13.3 GB and 41 s (../shared/reference-facts.md), against "
+        f"{projected['devkit peak RSS (GB)']:.1f} GB and {projected['devkit open (s)']:.0f} s projected here: fewer "
+        "table rows per sample in the synthetic world, and times taken on a loaded machine. What car1 adds: the devkit lives only while "
+        "the index is built (`_build_indexes`); `release_freed_memory` then runs the cycle collector (the devkit "
+        "refers to itself through `NuScenes.explorer`, so dropping it frees nothing) and glibc's `malloc_trim`, "
+        "before the first shard starts: tests/test_prepare_parts.py checks with a weak reference that it is gone, "
+        "and that no worker and no command holds a NuScenes object while shards are written. Workers start from a "
+        "forkserver, so they never inherit its pages. In these worlds the devkit is only about 10 MB against the "
+        "command's 200 MB of imported libraries, so the command's RSS while workers run cannot show the release; "
+        "the probe rows compare the RSS after the collector alone and after malloc_trim too. A worker holds one "
+        "shard: its RSS does not grow with the dataroot. The index the command keeps is plain data, "
+        f"{fit(n, [r['index_bytes'] for r in results])[1] / 1e3:.1f} KB per sample pickled; building it is serial and, "
+        f"at {fit(n, [r['index_s'] for r in results])[1] * 1e3:.0f} ms per sample here, the largest part of the "
+        "command's fixed cost on trainval.",
+        f"Prepare time at this scale is dominated by starting the workers (forkserver, imports): "
+        f"{seconds_per_sample:.2f} s per sample fitted with {WORKERS} workers at --image-scale {IMAGE_SCALE}; "
+        "bench_prepare gives the per-worker rate at the defaults, which sets the trainval time.",
     ]
     write_section("prepare-scale", "\n".join(lines))
     print("\n".join(lines))
