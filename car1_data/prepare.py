@@ -561,7 +561,7 @@ def _abort_error(err: BaseException, shard: int, path: Path, options: PrepareOpt
     elif isinstance(err, OSError):
         what = f"{err.strerror or err} {err.filename or ''} while preparing shard {shard} (OSError {err.errno})".replace("  ", " ")
     else:
-        what = f"{type(err).__name__} while preparing shard {shard}: {err}"
+        what = f"{type(err).__name__} while preparing shard {shard}: {' '.join(str(err).split())}"  # one line
     return PrepareAborted(f"{what}; queued shards were cancelled; {_resumable(path, options)}")
 
 
