@@ -1,12 +1,17 @@
 """``car1 prepare``: one offline pass from a nuScenes dataroot to one zarr store per split.
 
-dataroot -> index (plain data, devkit opened once) -> per-shard worker processes, each
-preparing its samples and writing whole shards (never two writers on a shard) -> the store
-marked complete, atomically, at the very end.
+dataroot -> index (plain data, devkit opened once and freed before any worker starts) ->
+per-shard worker processes, each preparing its samples and writing whole shards (never two
+writers on a shard) -> every shard checked present and whole -> the store marked complete,
+atomically, at the very end.
 
 Resuming: a finished shard leaves a marker file in ``<out>/.<split>.zarr.progress/``; the
-same command again skips those shards. Options that change the content are hashed into
-the store's attrs; a partial store with other options is refused unless --overwrite.
+same command again skips the shards whose marker and files check out. Options that change
+the content are hashed into the store's attrs; a partial store with other options is
+refused unless --overwrite. Any failure stops every worker at once (``_run_shards``).
+
+Many machines: ``--part I/N`` writes only the shards k with k % N == I into a store created
+atomically by whichever part comes first; ``--finalize`` checks and marks it complete.
 """
 from __future__ import annotations
 
