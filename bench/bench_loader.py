@@ -154,7 +154,8 @@ def children_rss_mb() -> float:
 
 def jpeg_bound_seconds(dataset: Car1Dataset, decoder: str, repeats: int = 2) -> float:
     """Seconds to decode every sample's 6 stored JPEGs, bytes already in memory: with car1's
-    decoder (simplejpeg into a reused buffer) or with cv2.imdecode."""
+    decoder (simplejpeg into a reused buffer, at the DCT scale the GPU-warp path decodes at)
+    or with cv2.imdecode (full size)."""
     import simplejpeg
 
     jpeg = dataset._array("camera/jpeg")
@@ -163,7 +164,7 @@ def jpeg_bound_seconds(dataset: Car1Dataset, decoder: str, repeats: int = 2) -> 
         sizes = dataset.tables.jpeg_size[row]
         data = np.asarray(jpeg[int(row), :, : int(sizes.max())])
         blobs.append([data[k, : sizes[k]].copy() for k in range(6)])
-    w, h = (int(v) for v in dataset.tables.image_size[dataset.rows[0], 0])
+    w, h = dataset.decoded_size(int(dataset.rows[0]), 0, dataset.device_eighths)
     buffer = np.empty((h, w, 3), np.uint8)
     best = float("inf")
     for _ in range(repeats):
@@ -171,28 +172,34 @@ def jpeg_bound_seconds(dataset: Car1Dataset, decoder: str, repeats: int = 2) -> 
         for sample in blobs:
             for blob in sample:
                 if decoder == "car1":
-                    simplejpeg.decode_jpeg(blob, "RGB", buffer=buffer)
+                    simplejpeg.decode_jpeg(blob, "RGB", min_width=w, min_height=h, buffer=buffer)
                 else:
                     cv2.imdecode(blob, cv2.IMREAD_COLOR)
         best = min(best, time.perf_counter() - start)
     return best
 
 
-def real_store() -> tuple[Path, str, str]:
-    """(store, dataroot, version): the v1.0-mini val split of nuscenes-real, 1 radar sweep
-    (the slice has no sweep files), prepared once under the temp dir."""
+IMAGE_FORMATS = ("original", "jpeg")
+
+
+def real_stores() -> tuple[dict, str, str]:
+    """({image format: store}, dataroot, version): the v1.0-mini val split of nuscenes-real,
+    1 radar sweep (the slice has no sweep files), prepared once per format under the temp dir."""
     from car1_data.prepare import PrepareOptions, prepare
 
     dataroot = str((REPO / ".." / "shared" / "nuscenes-real").resolve())
-    out = Path(tempfile.gettempdir()) / "car1_bench_loader"
-    prepare(PrepareOptions(dataroot=dataroot, version="v1.0-mini", split="val", out=str(out), radar_sweeps=1,
-                           progress=False))
-    return out / "val.zarr", dataroot, "v1.0-mini"
+    stores = {}
+    for image_format in IMAGE_FORMATS:
+        out = Path(tempfile.gettempdir()) / f"car1_bench_loader_{image_format}"
+        prepare(PrepareOptions(dataroot=dataroot, version="v1.0-mini", split="val", out=str(out), radar_sweeps=1,
+                               image_format=image_format, progress=False))
+        stores[image_format] = out / "val.zarr"
+    return stores, dataroot, "v1.0-mini"
 
 
-def synthetic_store() -> tuple[Path, str, str]:
-    """(store, dataroot, version): a car1 synth world (1600x900 camera JPEGs, 7 radar sweeps)
-    prepared with CaR1's 7 sweeps, under the temp dir."""
+def synthetic_stores() -> tuple[dict, str, str]:
+    """({image format: store}, dataroot, version): a car1 synth world (1600x900 camera JPEGs,
+    7 radar sweeps) prepared with CaR1's 7 sweeps, once per format under the temp dir."""
     from car1_data.prepare import PrepareOptions, prepare
     from car1_data.synth import SynthConfig, generate_world
 
@@ -200,9 +207,13 @@ def synthetic_store() -> tuple[Path, str, str]:
     world = root / "world"
     if not (world / "car1_synth_complete.json").exists():
         generate_world(world, SynthConfig(scenes=2, samples_per_scene=16), overwrite=True)
-    prepare(PrepareOptions(dataroot=str(world), version="v1.0-trainval", split="all", out=str(root / "cache"),
-                           radar_sweeps=7, progress=False))
-    return root / "cache" / "all.zarr", str(world), "v1.0-trainval"
+    stores = {}
+    for image_format in IMAGE_FORMATS:
+        out = root / f"cache_{image_format}"
+        prepare(PrepareOptions(dataroot=str(world), version="v1.0-trainval", split="all", out=str(out),
+                               radar_sweeps=7, image_format=image_format, progress=False))
+        stores[image_format] = out / "all.zarr"
+    return stores, str(world), "v1.0-trainval"
 
 
 CAR1_RUNS = (("stored", 0), ("stored", 1), ("stored", 2), ("stored", "2 threads"), ("uint8", 0), ("uint8", 1),
@@ -223,6 +234,11 @@ def car1_rates(datasets: dict, n: int, batch_size: int) -> dict:
     return rates
 
 
+def bound_rates(dataset: Car1Dataset, n: int) -> dict:
+    return {("bound", 0): n / jpeg_bound_seconds(dataset, "car1", repeats=3),
+            ("bound cv2", 0): n / jpeg_bound_seconds(dataset, "cv2", repeats=3)}
+
+
 def devkit_rates(nusc, dataset: Car1Dataset, n: int, batch_size: int, sweeps: int) -> dict:
     rates = {}
     for workers in (0, 2):
@@ -232,47 +248,60 @@ def devkit_rates(nusc, dataset: Car1Dataset, n: int, batch_size: int, sweeps: in
         epoch_seconds(loader, 0)  # warm-up as for car1: worker start, the raw files in the page cache
         rates["devkit", workers] = n / min(epoch_seconds(loader, 1), epoch_seconds(loader, 1))
         del loader
-    rates["bound", 0] = n / jpeg_bound_seconds(dataset, "car1", repeats=3)
-    rates["bound cv2", 0] = n / jpeg_bound_seconds(dataset, "cv2", repeats=3)
     return rates
 
 
-def measure(store: Path, dataroot: str, version: str, sweeps: int, samples: int, batch_size: int,
+def measure(stores: dict, dataroot: str, version: str, sweeps: int, samples: int, batch_size: int,
             rss_epochs: int, rounds: int) -> dict:
-    """Every contender on the first ``samples`` samples of ``store``: samples/s by row name,
-    the best of ``rounds`` rounds that each measure every contender once (the VM's speed
-    drifts; interleaving keeps a slow phase from landing on one contender only)."""
+    """Every contender on the first ``samples`` samples of each format's store (the same
+    samples, the same draws): samples/s by format and row name (the devkit's once), the best
+    of ``rounds`` rounds that each measure every contender once (the VM's speed drifts;
+    interleaving keeps a slow phase from landing on one contender only)."""
     configs = {"uint8": dict(image_dtype="uint8"), "float32": dict(image_dtype="float32"),
                "stored": dict(warp_images=False)}
-    datasets = {name: Car1Dataset(store, augment=True, seed=0, sample_indices=range(samples), **options)
-                for name, options in configs.items()}
-    dataset = datasets["uint8"]
-    n = len(dataset)
+    per_format = {fmt: {name: Car1Dataset(store, augment=True, seed=0, sample_indices=range(samples), **options)
+                        for name, options in configs.items()} for fmt, store in stores.items()}
+    reference = next(iter(per_format.values()))["uint8"]
+    n = len(reference)
 
     # before the devkit is loaded: workers forked from a process holding its tables would
     # show copy-on-write growth that is the devkit's, not the loader's
-    rss = []
-    if rss_epochs:
-        loader = make_loader(dataset, batch_size, num_workers=2, pin_memory=False)
-        for epoch in range(rss_epochs):
-            epoch_seconds(loader, epoch)
-            rss.append(children_rss_mb())
-        del loader
+    rss = {}
+    for fmt, datasets in per_format.items():
+        if rss_epochs:
+            loader = make_loader(datasets["uint8"], batch_size, num_workers=2, pin_memory=False)
+            rss[fmt] = []
+            for epoch in range(rss_epochs):
+                epoch_seconds(loader, epoch)
+                rss[fmt].append(children_rss_mb())
+            del loader
 
     from nuscenes.nuscenes import NuScenes
 
     nusc = NuScenes(version=version, dataroot=dataroot, verbose=False)
-    rates: dict = {}
+    rates: dict = {fmt: {} for fmt in per_format}
+    devkit: dict = {}
     for _ in range(rounds):
-        for key, rate in {**car1_rates(datasets, n, batch_size), **devkit_rates(nusc, dataset, n, batch_size, sweeps)}.items():
-            rates[key] = max(rates.get(key, 0.0), rate)
-    # the two loaders make the same images: mean |difference| (0..255) on the first sample
-    ours_images = datasets["float32"][(1, 0)]["images"]
-    devkit_images = DevkitOnTheFlyDataset(nusc, dataset, epoch=1, sweeps=sweeps)[0]["images"]
-    difference = float(np.mean(np.abs(ours_images - devkit_images) * np.asarray(IMAGENET_STD)[:, None, None])) * 255
-    points = np.mean([len(dataset[(1, i)]["radar_points"]) for i in range(min(n, 4))])
-    size = tuple(int(v) for v in dataset.tables.image_size[dataset.rows[0], 0])
-    return {"rates": rates, "rss": rss, "difference": difference, "n": n, "points": points, "stored_size": size}
+        for fmt, datasets in per_format.items():
+            for key, rate in {**car1_rates(datasets, n, batch_size), **bound_rates(datasets["stored"], n)}.items():
+                rates[fmt][key] = max(rates[fmt].get(key, 0.0), rate)
+        for key, rate in devkit_rates(nusc, reference, n, batch_size, sweeps).items():
+            devkit[key] = max(devkit.get(key, 0.0), rate)
+    for fmt in rates:
+        rates[fmt].update(devkit)
+    # the loaders make the same images: mean |difference| (0..255) on the first sample
+    devkit_images = DevkitOnTheFlyDataset(nusc, reference, epoch=1, sweeps=sweeps)[0]["images"]
+    std = np.asarray(IMAGENET_STD)[:, None, None]
+    difference = {fmt: float(np.mean(np.abs(d["float32"][(1, 0)]["images"] - devkit_images) * std)) * 255
+                  for fmt, d in per_format.items()}
+    first, second = (d["float32"][(1, 0)]["images"] for d in per_format.values())
+    between = float(np.mean(np.abs(first - second) * std)) * 255
+    points = np.mean([len(reference[(1, i)]["radar_points"]) for i in range(min(n, 4))])
+    sizes = {fmt: (tuple(int(v) for v in d["stored"].tables.image_size[d["stored"].rows[0], 0]),
+                   d["stored"].decoded_size(int(d["stored"].rows[0]), 0, d["stored"].device_eighths),
+                   d["stored"].device_eighths) for fmt, d in per_format.items()}
+    return {"rates": rates, "rss": rss, "difference": difference, "between": between, "n": n, "points": points,
+            "sizes": sizes}
 
 
 ROWS = (
@@ -288,52 +317,55 @@ ROWS = (
     (("float32", 2), "car1, warped float32 normalised images, 2 workers"),
     (("devkit", 0), "devkit on-the-fly (float32 normalised), 0 workers"),
     (("devkit", 2), "devkit on-the-fly (float32 normalised), 2 workers"),
-    (("bound", 0), "bound: decode the 6 stored JPEGs only, car1's decoder (1 core)"),
-    (("bound cv2", 0), "bound: the same with cv2.imdecode (1 core)"),
+    (("bound", 0), "bound: decode the 6 stored JPEGs only, car1's decoder at the GPU-warp path's scale (1 core)"),
+    (("bound cv2", 0), "bound: the same, full size, with cv2.imdecode (1 core)"),
 )
 
 
 def report(title: str, m: dict) -> str:
-    r = m["rates"]
-    table = "\n".join(f"| {name} | {r[key]:.2f} | {1e3 / r[key]:.1f} | {r[key] / r['devkit', 0]:.1f}x |" for key, name in ROWS)
-    lines = [
-        f"### {title}",
-        "",
-        "| loader | samples/s | ms/sample | vs devkit, 0 workers |",
-        "| --- | --- | --- | --- |",
-        table,
-        "",
-        f"- vs the devkit loader at the same parallelism (in process / 2 worker processes / car1's 2 loader threads "
-        f"vs the devkit's 2 worker processes): GPU warp {r['stored', 0] / r['devkit', 0]:.1f}x / "
-        f"{r['stored', 2] / r['devkit', 2]:.1f}x / {r['stored', '2 threads'] / r['devkit', 2]:.1f}x; warped uint8 "
-        f"{r['uint8', 0] / r['devkit', 0]:.1f}x / {r['uint8', 2] / r['devkit', 2]:.1f}x / "
-        f"{r['uint8', '2 threads'] / r['devkit', 2]:.1f}x; warped float32 {r['float32', 0] / r['devkit', 0]:.1f}x / "
-        f"{r['float32', 2] / r['devkit', 2]:.1f}x (goal: at least 10x).",
-        f"- time per sample in one process vs the JPEG bound on one core: GPU warp {r['bound', 0] / r['stored', 0]:.2f}x, "
-        f"warped uint8 {r['bound', 0] / r['uint8', 0]:.2f}x, warped float32 {r['bound', 0] / r['float32', 0]:.2f}x "
-        "(goal: within 2x).",
-        f"- {m['points']:.0f} radar points per sample (after the devkit filter); stored images {m['stored_size'][0]}x"
-        f"{m['stored_size'][1]}; the first sample's network images of car1 and the devkit loader differ by "
-        f"{m['difference']:.1f} grey levels on average (PIL bicubic resize + separate rotate vs one bilinear warp).",
-    ]
-    if m["rss"]:
-        lines.append(f"- Worker RSS (2 persistent workers, summed, MB) after each of {len(m['rss'])} epochs: "
-                     f"{', '.join(f'{v:.0f}' for v in m['rss'])}.")
+    formats = list(m["rates"])
+    head = " | ".join(f"{fmt}: samples/s | {fmt}: vs devkit, 0 workers" for fmt in formats)
+    table = "\n".join(
+        f"| {name} | " + " | ".join(f"{m['rates'][fmt][key]:.2f} | {m['rates'][fmt][key] / m['rates'][fmt]['devkit', 0]:.1f}x"
+                                    for fmt in formats) + " |"
+        for key, name in ROWS)
+    lines = [f"### {title}", "", f"| loader | {head} |", "| --- |" + " --- | --- |" * len(formats), table, ""]
+    for fmt in formats:
+        r = m["rates"][fmt]
+        stored, decoded, eighths = m["sizes"][fmt]
+        lines += [
+            f"- `{fmt}` (stored {stored[0]}x{stored[1]}; the GPU-warp path decodes at {eighths}/8: {decoded[0]}x{decoded[1]}): "
+            f"vs the devkit loader at the same parallelism (in process / 2 worker processes / car1's 2 loader threads "
+            f"vs the devkit's 2 worker processes): GPU warp {r['stored', 0] / r['devkit', 0]:.1f}x / "
+            f"{r['stored', 2] / r['devkit', 2]:.1f}x / {r['stored', '2 threads'] / r['devkit', 2]:.1f}x; warped uint8 "
+            f"{r['uint8', 0] / r['devkit', 0]:.1f}x / {r['uint8', 2] / r['devkit', 2]:.1f}x / "
+            f"{r['uint8', '2 threads'] / r['devkit', 2]:.1f}x; warped float32 {r['float32', 0] / r['devkit', 0]:.1f}x / "
+            f"{r['float32', 2] / r['devkit', 2]:.1f}x (goal: at least 10x). Time per sample in one process vs the decode "
+            f"bound on one core: GPU warp {r['bound', 0] / r['stored', 0]:.2f}x, warped uint8 {r['bound', 0] / r['uint8', 0]:.2f}x, "
+            f"warped float32 {r['bound', 0] / r['float32', 0]:.2f}x (goal: within 2x); its first sample's network images "
+            f"differ from the devkit loader's by {m['difference'][fmt]:.1f} grey levels on average (PIL bicubic resize + "
+            f"separate rotate vs one bilinear warp).",
+        ]
+        if m["rss"].get(fmt):
+            lines.append(f"- `{fmt}`: worker RSS (2 persistent workers, summed, MB) after each of {len(m['rss'][fmt])} "
+                         f"epochs: {', '.join(f'{v:.0f}' for v in m['rss'][fmt])}.")
+    lines.append(f"- {m['points']:.0f} radar points per sample (after the devkit filter); the first sample's network "
+                 f"images of the two formats differ by {m['between']:.2f} grey levels on average.")
     return "\n".join(lines)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--samples", type=int, default=32)
     parser.add_argument("--batch-size", type=int, default=2)
     parser.add_argument("--rss-epochs", type=int, default=6)
     parser.add_argument("--rounds", type=int, default=2)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     cv2.setNumThreads(1)  # in-process runs use one core, as each worker does
     torch.set_num_threads(1)
-    real = measure(*real_store(), sweeps=1, samples=args.samples, batch_size=args.batch_size, rss_epochs=args.rss_epochs,
+    real = measure(*real_stores(), sweeps=1, samples=args.samples, batch_size=args.batch_size, rss_epochs=args.rss_epochs,
                    rounds=args.rounds)
-    synthetic = measure(*synthetic_store(), sweeps=7, samples=args.samples, batch_size=args.batch_size, rss_epochs=0,
+    synthetic = measure(*synthetic_stores(), sweeps=7, samples=args.samples, batch_size=args.batch_size, rss_epochs=0,
                         rounds=args.rounds)
     load = os.getloadavg()[0]
     markdown = (
@@ -347,7 +379,10 @@ def main() -> None:
         f"{load:.1f} at the end.\n\n"
         "The devkit loader makes each sample from the raw dataroot as SimpleBEV- / bevradar-style projects do: PIL "
         "decode of the 1600x900 JPEG, resize, crop, flip, rotate, normalise; `RadarPointCloud.from_file_multisweep` "
-        "per radar; `get_boxes` moved to the ego frame; labels rasterised. car1 reads the prepared store. "
+        "per radar; `get_boxes` moved to the ego frame; labels rasterised. car1 reads the prepared store, one per image format on the same samples: "
+        "`--image-format original` (the dataroot's JPEG files unchanged; the loader decodes each at the smallest "
+        "libjpeg-turbo scale M/8 that covers the drawn resize, 5/8 = 1000x563 for the GPU-warp path) and `jpeg` "
+        "(decoded at 5/8 by prepare and re-encoded at q95: 1000x563, decoded whole, or at 7/8 for a small resize). "
         "Three car1 image paths: the decoded stored images with the warp (one `grid_sample` per batch) and the "
         "normalisation left to the GPU, which is what `car1 train` and `car1 eval` do on CUDA (`--image-warp auto`); "
         "warped uint8 images, normalised by the model (what they do on a CPU); warped float32 normalised images "
@@ -366,6 +401,7 @@ def main() -> None:
     )
     print(markdown)
     write_section("loader", markdown)
+    return {"real": real, "synthetic": synthetic}
 
 
 if __name__ == "__main__":

@@ -42,7 +42,8 @@ REAL_DATAROOT = (REPO / ".." / "shared" / "nuscenes-real").resolve()
 REAL_VERSION = "v1.0-mini"
 REAL_SAMPLES = 40
 SYNTH_SWEEPS = 7
-IMAGE_SIZE = (1000, 562)  # car1's --image-scale 0.625
+IMAGE_SIZE = (1000, 562)  # the baseline's resize: 0.625 of 1600x900, rounded
+IMAGE_FORMATS = ("original", "jpeg")
 JPEG_QUALITY = 95
 SHARD = 32
 # devkit radar matrix rows (file field order) -> car1 point columns
@@ -234,10 +235,11 @@ def devkit_prepare(dataroot: Path, version: str, split: str, limit: int | None, 
 
 
 def car1_prepare(dataroot: Path, version: str, split: str, limit: int | None, sweeps: int, out: Path,
-                 missing_sweeps: str = "fail") -> dict:
+                 missing_sweeps: str = "fail", image_format: str = "jpeg") -> dict:
     started = time.perf_counter()
     (summary,) = prepare(PrepareOptions(dataroot=str(dataroot), version=version, split=split, out=str(out), limit=limit,
-                                        radar_sweeps=sweeps, missing_sweeps=missing_sweeps, workers=1, progress=False))
+                                        radar_sweeps=sweeps, missing_sweeps=missing_sweeps, workers=1, progress=False,
+                                        image_format=image_format))
     return {"samples": summary.samples, "seconds": time.perf_counter() - started, "bytes": summary.bytes_on_disk,
             "path": summary.path}
 
@@ -269,16 +271,17 @@ def dataroot_bytes_per_sample(store_path: str, dataroot: Path, version: str, swe
     return total / len(tokens)
 
 
-def image_seconds_per_sample(dataroot: Path, version: str, split: str, limit: int | None) -> float:
-    """car1's own image work alone (decode, resize, encode of the 6 cameras) per sample."""
-    from car1_data.images import encode_jpeg, load_resized
+def image_seconds_per_sample(dataroot: Path, version: str, split: str, limit: int | None, image_format: str) -> float:
+    """car1's own image work alone per sample (the 6 cameras as prepare stores them: the file
+    read and its header checked for ``original``; DCT-scaled decode + encode for ``jpeg``)."""
+    from car1_data.images import stored_jpeg
     from car1_data.nuscenes_index import build_index
 
     index = build_index(dataroot, version, split, radar_sweeps=1, limit=limit, progress=False)
     started = time.perf_counter()
     for sample in index.samples:
         for cam in sample.cameras:
-            encode_jpeg(load_resized(cam.path, IMAGE_SIZE, (cam.width, cam.height)), JPEG_QUALITY)
+            stored_jpeg(cam.path, (cam.width, cam.height), image_format, 0.625, JPEG_QUALITY)
     return (time.perf_counter() - started) / len(index)
 
 
@@ -293,19 +296,23 @@ def warm_file_cache(dataroot: Path) -> None:
 
 def compare(name: str, dataroot: Path, version: str, split: str, limit: int | None, sweeps: int,
             missing_sweeps: str, work: Path) -> dict:
+    """The devkit baseline once, then car1 with each image format, one after the other."""
     warm_file_cache(dataroot)
     base = devkit_prepare(dataroot, version, split, limit, sweeps, work / f"{name}-devkit")
-    ours = car1_prepare(dataroot, version, split, limit, sweeps, work / f"{name}-car1", missing_sweeps)
-    assert base["samples"] == ours["samples"], (base, ours)
     devkit_bytes = directory_bytes(Path(work / f"{name}-devkit" / f"{split}.zarr"))
-    return {
-        "name": name, "samples": ours["samples"], "sweeps": sweeps,
-        "car1_rate": ours["samples"] / ours["seconds"], "devkit_rate": base["samples"] / base["seconds"],
-        "devkit_open": base["open_seconds"],
-        "store_per_sample": ours["bytes"] / ours["samples"], "devkit_store_per_sample": devkit_bytes / base["samples"],
-        "dataroot_per_sample": dataroot_bytes_per_sample(ours["path"], dataroot, version, sweeps),
-        "image_seconds": image_seconds_per_sample(dataroot, version, split, limit),
-    }
+    result = {"name": name, "samples": base["samples"], "sweeps": sweeps, "devkit_rate": base["samples"] / base["seconds"],
+              "devkit_open": base["open_seconds"], "devkit_store_per_sample": devkit_bytes / base["samples"],
+              "formats": {}}
+    for image_format in IMAGE_FORMATS:
+        ours = car1_prepare(dataroot, version, split, limit, sweeps, work / f"{name}-car1-{image_format}", missing_sweeps,
+                            image_format)
+        assert base["samples"] == ours["samples"], (base, ours)
+        result["formats"][image_format] = {
+            "car1_rate": ours["samples"] / ours["seconds"], "store_per_sample": ours["bytes"] / ours["samples"],
+            "image_seconds": image_seconds_per_sample(dataroot, version, split, limit, image_format),
+        }
+        result.setdefault("dataroot_per_sample", dataroot_bytes_per_sample(ours["path"], dataroot, version, sweeps))
+    return result
 
 
 def make_synthetic_world(out: Path) -> Path | None:
@@ -318,7 +325,7 @@ def make_synthetic_world(out: Path) -> Path | None:
     return out if done.returncode == 0 else None
 
 
-def main() -> None:
+def main() -> list[dict]:
     work = Path(tempfile.mkdtemp(prefix="car1-bench-prepare-"))
     results, notes = [], []
     try:
@@ -341,21 +348,23 @@ def main() -> None:
         f"moved into ref, full-size `cv2.imread` + `cv2.resize` + encode, labels by matplotlib point-in-polygon over each "
         f"vehicle footprint's bounding box. {machine_line()}.",
         "",
-        "| data | samples | sweeps | car1 samples/s/worker | devkit samples/s/worker | speed-up | car1 image work share | car1 store MB/sample | dataroot MB/sample | store / dataroot |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| data | samples | sweeps | car1 --image-format | car1 samples/s/worker | devkit samples/s/worker | speed-up | car1 image work share | car1 store MB/sample | dataroot MB/sample | store / dataroot |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in results:
-        lines.append(
-            f"| {r['name']} | {r['samples']} | {r['sweeps']} | {r['car1_rate']:.2f} | {r['devkit_rate']:.2f} | "
-            f"{r['car1_rate'] / r['devkit_rate']:.2f}x | {r['image_seconds'] * r['car1_rate']:.0%} | {r['store_per_sample'] / 1e6:.3f} | {r['dataroot_per_sample'] / 1e6:.3f} | "
-            f"{r['store_per_sample'] / r['dataroot_per_sample']:.2f} |")
+        for image_format, f in r["formats"].items():
+            lines.append(
+                f"| {r['name']} | {r['samples']} | {r['sweeps']} | {image_format} | {f['car1_rate']:.2f} | {r['devkit_rate']:.2f} | "
+                f"{f['car1_rate'] / r['devkit_rate']:.2f}x | {f['image_seconds'] * f['car1_rate']:.0%} | "
+                f"{f['store_per_sample'] / 1e6:.3f} | {r['dataroot_per_sample'] / 1e6:.3f} | "
+                f"{f['store_per_sample'] / r['dataroot_per_sample']:.2f} |")
     lines.append("")
-    lines.append("Image work share: the part of car1's time per sample spent decoding, resizing and re-encoding the 6 "
-                 "camera images (timed alone, same samples). At --image-scale 0.625 no reduced-size JPEG decoding "
-                 "applies (it needs a scale <= 1/2), so car1 and the baseline do the same full-size decode and resize; "
-                 "where that share is large the speed-up cannot be. Dataroot bytes per sample: the 6 key-frame JPEGs "
-                 "(1600x900) plus the radar PCDs a sample reads (up to `sweeps` per radar that exist on disk); the store "
-                 "holds 1000x562 q95 JPEGs (zero-padded, zstd level 1), radar, boxes, labels and calibration. "
+    lines.append("Image work share: the part of car1's time per sample spent on the 6 camera images (timed alone, same "
+                 "samples): for `original` reading each file and checking its header (the bytes are stored unchanged), "
+                 "for `jpeg` libjpeg-turbo's DCT-scaled decode straight to 5/8 (1000x563) and a q95 4:2:0 encode. The "
+                 "baseline decodes full size, resizes with cv2.INTER_AREA and encodes. Dataroot bytes per sample: the 6 "
+                 "key-frame JPEGs (1600x900) plus the radar PCDs a sample reads (up to `sweeps` per radar that exist on "
+                 "disk); the store holds the JPEGs (zero-padded, zstd level 1), radar, boxes, labels and calibration. "
                  "Devkit open time (included in both): "
                  + ", ".join(f"{r['devkit_open']:.1f} s ({r['name'].split(' ')[0]})" for r in results) + ". "
                  "Both contenders ran one after the other on a machine shared with other jobs; compare the ratio, "
@@ -363,6 +372,7 @@ def main() -> None:
     lines.extend(notes)
     write_section("prepare", "\n".join(lines))
     print("\n".join(lines))
+    return results
 
 
 if __name__ == "__main__":

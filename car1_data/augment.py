@@ -7,9 +7,10 @@ pixels to the network input's pixels (pixel centres at integer coordinates, as i
     stored -> original 1600x900 -> resized by s -> cropped -> flipped -> rotated about the crop centre
 
 The resize factor is relative to the original 1600x900 (as CaR1 states it), while the store
-holds images at its own scale, so the stored -> original step is the inverse of the store's
-resize. The image is warped once with ``A`` (one interpolation), and the network projects a
-camera-frame point with ``A @ K``.
+holds images at its own scale (attrs ``stored_image_scale``) and the loader may decode them
+smaller still (a DCT-scaled decode at M/8, ``decode_eighths``), so the first step is the
+inverse of that total scaling. The image is warped once with ``A`` (one interpolation), and
+the network projects a camera-frame point with ``A @ K`` (K of the stored image).
 
 BEV augmentation (per sample): one 4x4 matrix ``M`` acting on ref,
 ``M = translation · rotation_z · scale · flips``. It moves radar positions (``M``), radar
@@ -36,7 +37,7 @@ from car1_data.conventions import (
     BevGrid,
 )
 from car1_data.errors import Car1InputError
-from car1_data.images import resize_matrix
+from car1_data.images import covering_eighths, resize_matrix, scale_matrix
 from car1_data.labels import rasterise_vehicle_labels
 
 # --------------------------------------------------------------------------- configuration
@@ -149,10 +150,24 @@ def eval_image_augmentation(config: ImageAugConfig) -> ImageAugParams:
     return ImageAugParams(config.eval_resize, tuple(config.eval_crop), False, 0.0)
 
 
+def decode_eighths(resize: float, image_scale: tuple[float, float]) -> int:
+    """M of the smallest DCT-scaled decode (M/8) of an image stored at ``image_scale`` (sx, sy)
+    of the original that still has the resolution of a resize by ``resize`` of the original."""
+    return covering_eighths(max(resize / image_scale[0], resize / image_scale[1]))
+
+
 def image_pixel_transform(params: ImageAugParams, stored_size: tuple[int, int],
-                          original_size: tuple[int, int] = ORIGINAL_SIZE) -> np.ndarray:
-    """A (3x3, float64): stored-image pixel -> network-input pixel, pixel centres at integers."""
-    stored_to_original = resize_matrix(stored_size, original_size)  # the inverse of the store's resize, exactly
+                          original_size: tuple[int, int] = ORIGINAL_SIZE,
+                          image_scale: tuple[float, float] | None = None) -> np.ndarray:
+    """A (3x3, float64): image pixel -> network-input pixel, pixel centres at integers.
+
+    ``image_scale`` (sx, sy): the image is the original scaled by these about its edges (the
+    store's scale times the loader's decode scale M/8); None: the image is the original resized
+    to ``stored_size`` (sx = w / 1600, sy = h / 900)."""
+    if image_scale is None:
+        stored_to_original = resize_matrix(stored_size, original_size)  # the inverse of the store's resize, exactly
+    else:
+        stored_to_original = scale_matrix(1.0 / image_scale[0], 1.0 / image_scale[1])
     original_to_resized = resize_matrix(original_size, resized_size(params.resize, original_size))
     x0, y0, x1, y1 = params.crop
     crop = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])

@@ -34,6 +34,7 @@ from car1_data.augment import (
     bev_labels,
     bev_transform,
     check_bev_transform,
+    decode_eighths,
     eval_image_augmentation,
     image_pixel_transform,
     labels_from_visibility_map,
@@ -46,11 +47,12 @@ from car1_data.augment import (
     transform_radar,
     warp_image,
 )
-from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, RADAR_POINT_COLUMNS, BevGrid
+from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, IMAGE_HEIGHT, IMAGE_WIDTH, RADAR_POINT_COLUMNS, BevGrid
 from car1_data.errors import Car1InputError
+from car1_data.images import dct_scaled_size, scale_matrix
 from car1_data.radar_accumulate import encode_radar_features
 from car1_data.radar_pcd import RadarFilter, radar_filter_by_name, radar_keep_mask
-from car1_data.store import decode_token, open_store
+from car1_data.store import decode_token, open_store, read_car1_attrs
 
 LABEL_GRIDS: tuple[BevGrid, ...] = (GRID_200, GRID_256)
 # "float32": ImageNet-normalised RGB, ready for the network; "uint8": RGB 0..255, 4x fewer
@@ -308,6 +310,11 @@ class Car1Dataset(Dataset):
         self.seed = int(seed)
         self.epoch = 0
         self.tables = StoreTables.read(open_store(self.store_path), self.store_path)
+        self.image_scale = stored_image_scale(read_car1_attrs(self.store_path))
+        # the GPU-warp path ships one decoded size per store: the decode scale that covers the
+        # largest resize the augmentation may draw (the CPU warp picks one per camera)
+        largest = image_aug.resize_range[1] if self.augment else image_aug.eval_resize
+        self.device_eighths = decode_eighths(largest, self.image_scale)
         rows = self.tables.valid_rows
         if sample_indices is not None:
             positions = np.asarray(sample_indices, dtype=np.int64)
@@ -358,15 +365,27 @@ class Car1Dataset(Dataset):
             buffer = scratch[name] = np.empty(shape, dtype=np.uint8)
         return buffer
 
-    def decode_image(self, blob: np.ndarray, row: int, cam: int, out: np.ndarray | None = None) -> np.ndarray:
-        """A stored JPEG -> (h, w, 3) RGB uint8, decoded into ``out`` or else this process's
-        scratch buffer (valid until the next call). libjpeg-turbo via simplejpeg: the same
-        pixels as cv2.imdecode, straight into a given buffer and in RGB."""
-        w, h = (int(v) for v in self.tables.image_size[row, cam])
+    def decoded_size(self, row: int, cam: int, eighths: int = 8) -> tuple[int, int]:
+        """(w, h) of a stored image decoded at eighths/8 (rounded up, as libjpeg-turbo does)."""
+        return dct_scaled_size(tuple(int(v) for v in self.tables.image_size[row, cam]), eighths)
+
+    def decoded_scale(self, eighths: int) -> tuple[float, float]:
+        """(sx, sy) of a stored image decoded at eighths/8, relative to the original 1600x900."""
+        return self.image_scale[0] * eighths / 8, self.image_scale[1] * eighths / 8
+
+    def decode_image(self, blob: np.ndarray, row: int, cam: int, out: np.ndarray | None = None,
+                     eighths: int = 8) -> np.ndarray:
+        """A stored JPEG -> RGB uint8 decoded at eighths/8 of the stored size (libjpeg-turbo's
+        DCT-scaled decode: exactly that scaling about the image edges, rounded-up size), into
+        ``out`` or else this process's scratch buffer (valid until the next call). At 8/8 the
+        same pixels as cv2.imdecode, straight into a given buffer and in RGB."""
+        w, h = self.decoded_size(row, cam, eighths)
         try:
-            image = simplejpeg.decode_jpeg(blob, "RGB", buffer=self._buffer("decoded", (h, w, 3)) if out is None else out)
+            buffer = self._buffer(f"decoded {w}x{h}", (h, w, 3)) if out is None else out
+            image = simplejpeg.decode_jpeg(blob, "RGB", min_width=w, min_height=h, buffer=buffer)
             if image.shape != (h, w, 3):
-                raise ValueError(f"decoded size {image.shape[1]}x{image.shape[0]}, camera/image_size says {w}x{h}")
+                raise ValueError(f"decoded size {image.shape[1]}x{image.shape[0]} at {eighths}/8, camera/image_size "
+                                 f"{tuple(self.tables.image_size[row, cam])} gives {w}x{h}")
             return image
         except ValueError as err:
             raise Car1InputError(f"{self.store_path}: camera/jpeg row {row} camera {CAMERA_ORDER[cam]} "
@@ -392,7 +411,7 @@ class Car1Dataset(Dataset):
         sizes = self.tables.image_size[self.rows[positions]]  # (B, 6, 2) stored (w, h)
         if self.warp_images or not positions or (sizes != sizes[0, 0]).any():
             return [self._sample(k) for k in keys]
-        w, h = (int(v) for v in sizes[0, 0])
+        w, h = dct_scaled_size(tuple(int(v) for v in sizes[0, 0]), self.device_eighths)
         batch_images = np.empty((len(keys), len(CAMERA_ORDER), h, w, 3), dtype=np.uint8)
         return [self._sample(k, batch_images[i]) for i, k in enumerate(keys)]
 
@@ -423,22 +442,29 @@ class Car1Dataset(Dataset):
         sizes = tables.jpeg_size[row]
         blobs = self._row("camera/jpeg", row)
         transforms = np.empty((len(CAMERA_ORDER), 3, 3), dtype=np.float64)
-        if not self.warp_images:  # decoded straight into the sample; the device warps
-            stored_size = tuple(int(v) for v in tables.image_size[row, 0])
-            if (tables.image_size[row] != stored_size).any():
+        decode_scales = np.empty(len(CAMERA_ORDER), dtype=np.float64)  # M/8 of each camera's decode
+        if not self.warp_images:  # decoded straight into the sample (one size for all); the device warps
+            if (tables.image_size[row] != tables.image_size[row, 0]).any():
                 raise Car1InputError(f"{self.store_path}: row {row} has cameras of different stored sizes; "
                                      "use warp_images=True")
-            shape = (len(CAMERA_ORDER), stored_size[1], stored_size[0], 3)
+            eighths = self.device_eighths
+            w, h = self.decoded_size(row, 0, eighths)
+            shape = (len(CAMERA_ORDER), h, w, 3)
             images = stored_out if stored_out is not None and stored_out.shape == shape else np.empty(shape, np.uint8)
             for cam, params in enumerate(image_params):
-                self.decode_image(blobs[cam, : sizes[cam]], row, cam, out=images[cam])
-                transforms[cam] = image_pixel_transform(params, stored_size)
+                self.decode_image(blobs[cam, : sizes[cam]], row, cam, out=images[cam], eighths=eighths)
+                transforms[cam] = image_pixel_transform(params, (w, h), image_scale=self.decoded_scale(eighths))
+                decode_scales[cam] = eighths / 8
         else:
             images = np.empty((len(CAMERA_ORDER), 3, fh, fw), dtype=self.image_dtype)
             warped = self._buffer("warped", (fh, fw, 3))
             for cam, params in enumerate(image_params):
-                stored = self.decode_image(blobs[cam, : sizes[cam]], row, cam)
-                transforms[cam] = image_pixel_transform(params, (stored.shape[1], stored.shape[0]))
+                # the cheapest decode that still covers this camera's resize (e.g. 1/2 for resize < 0.5 of an original)
+                eighths = decode_eighths(params.resize, self.image_scale)
+                stored = self.decode_image(blobs[cam, : sizes[cam]], row, cam, eighths=eighths)
+                transforms[cam] = image_pixel_transform(params, (stored.shape[1], stored.shape[0]),
+                                                        image_scale=self.decoded_scale(eighths))
+                decode_scales[cam] = eighths / 8
                 warp_image(stored, transforms[cam], (fw, fh), out=warped)
                 if self.image_dtype == "uint8":
                     planes_into(warped, images[cam])
@@ -449,7 +475,9 @@ class Car1Dataset(Dataset):
         points, features = transform_radar(points, features, M)
         sample: dict[str, Any] = {
             "images" if self.warp_images else "stored_images": images,
-            "intrinsics": tables.intrinsics[row].astype(np.float32),
+            # K and A of the image as decoded (the stored K scaled by M/8, exactly: see images.py);
+            # A·K, all the network uses, is the same whatever the decode scale
+            "intrinsics": (decoded_intrinsics(tables.intrinsics[row], decode_scales)).astype(np.float32),
             "image_transform": transforms.astype(np.float32),
             "cam_to_ego": transform_cameras(tables.cam_to_ego[row], M).astype(np.float32),
             "bev_transform": M.astype(np.float32),
@@ -493,3 +521,22 @@ class Car1Dataset(Dataset):
         """(target, valid) of a store row on ``grid``, re-rasterised from footprints moved by M."""
         footprints, visibility, is_vehicle = self.boxes(row)
         return bev_labels(transform_footprints(footprints, M), visibility, is_vehicle, grid)
+
+
+def stored_image_scale(meta: dict) -> tuple[float, float]:
+    """(sx, sy): a store's images are the original 1600x900 scaled by these about the image
+    edges (attrs ``stored_image_scale``; a store written before that attr: its image_size
+    over 1600x900, which is what its resize was)."""
+    if "stored_image_scale" in meta:
+        sx, sy = meta["stored_image_scale"]
+        return float(sx), float(sy)
+    w, h = meta["image_size"]
+    return w / IMAGE_WIDTH, h / IMAGE_HEIGHT
+
+
+def decoded_intrinsics(intrinsics: np.ndarray, decode_scales: np.ndarray) -> np.ndarray:
+    """(6, 3, 3) K of the stored images decoded at ``decode_scales`` (M/8 each): S(M/8) K."""
+    out = np.empty_like(intrinsics, dtype=np.float64)
+    for cam, scale in enumerate(decode_scales):
+        out[cam] = scale_matrix(scale, scale) @ intrinsics[cam]
+    return out

@@ -40,7 +40,7 @@ from car1_data.conventions import (
     radar_capacity,
 )
 from car1_data.errors import Car1InputError
-from car1_data.images import encode_jpeg, load_resized, resize_matrix, stored_image_size
+from car1_data.images import IMAGE_FORMATS, stored_image_scale, stored_image_size, stored_jpeg
 from car1_data.labels import box_footprints, rasterise_vehicle_labels, vehicle_mask
 from car1_data.nuscenes_index import NuScenesIndex, SampleInfo, build_index, open_nuscenes
 from car1_data.radar_accumulate import MissingSweepError, accumulate_radar, encode_radar_features
@@ -71,6 +71,7 @@ class PrepareOptions:
     radar_sweeps: int = 7
     radar_min_distance: float = 1.0
     object_motion_compensation: bool = True
+    image_format: str = "jpeg"  # original: the dataroot's JPEG bytes; jpeg: decoded at image_scale, re-encoded
     image_scale: float = 0.625
     jpeg_quality: int = 95
     samples_per_shard: int = 32
@@ -90,6 +91,7 @@ class PrepareOptions:
             "radar_sweeps": self.radar_sweeps,
             "radar_min_distance": self.radar_min_distance,
             "object_motion_compensation": self.object_motion_compensation,
+            "image_format": self.image_format,
             "image_scale": self.image_scale,
             "jpeg_quality": self.jpeg_quality,
             "samples_per_shard": self.samples_per_shard,
@@ -105,6 +107,7 @@ class PrepareOptions:
         checks = [
             (self.radar_sweeps >= 1, f"--radar-sweeps {self.radar_sweeps}: must be at least 1"),
             (self.radar_min_distance >= 0, f"--radar-min-distance {self.radar_min_distance}: must be >= 0"),
+            (self.image_format in IMAGE_FORMATS, f"--image-format {self.image_format}: choose original or jpeg"),
             (0 < self.image_scale <= 1, f"--image-scale {self.image_scale}: must be in (0, 1]"),
             (1 <= self.jpeg_quality <= 100, f"--jpeg-quality {self.jpeg_quality}: must be in 1..100"),
             (self.samples_per_shard >= 1, f"--samples-per-shard {self.samples_per_shard}: must be at least 1"),
@@ -163,13 +166,16 @@ def prepare_sample(sample: SampleInfo, options: PrepareOptions, layout: StoreLay
     sizes = np.zeros(len(CAMERA_ORDER), dtype=np.int32)
     intrinsics = np.zeros((len(CAMERA_ORDER), 3, 3))
     for k, cam in enumerate(sample.cameras):
-        image = load_resized(cam.path, (w, h), (cam.width, cam.height))
-        blob = encode_jpeg(image, options.jpeg_quality)
+        blob, size, original_to_stored = stored_jpeg(cam.path, (cam.width, cam.height), options.image_format,
+                                                     options.image_scale, options.jpeg_quality)
+        if size != (w, h):  # build_layout checked every camera is 1600x900: cannot happen unless the file changed
+            raise Car1InputError(f"camera image {cam.path}: stored as {size[0]}x{size[1]}, the store holds {w}x{h}")
         if len(blob) > layout.jpeg_capacity:
-            raise Car1InputError(f"camera image {cam.path}: {len(blob)} JPEG bytes exceed the store's {layout.jpeg_capacity}")
+            raise Car1InputError(f"camera image {cam.path}: {len(blob)} JPEG bytes exceed the store's {layout.jpeg_capacity} "
+                                 f"(the file grew since prepare started?)")
         jpeg[k, : len(blob)] = blob
         sizes[k] = len(blob)
-        intrinsics[k] = resize_matrix((cam.width, cam.height), (w, h)) @ cam.intrinsics
+        intrinsics[k] = original_to_stored @ cam.intrinsics
     row["camera/jpeg"] = jpeg
     row["camera/jpeg_size"] = sizes
     row["camera/image_size"] = np.tile(np.array([w, h], dtype=np.int32), (len(CAMERA_ORDER), 1))
@@ -308,7 +314,14 @@ def directory_bytes(path: Path) -> int:
 
 
 def build_layout(index: NuScenesIndex, options: PrepareOptions) -> StoreLayout:
-    w, h = stored_image_size(IMAGE_WIDTH, IMAGE_HEIGHT, options.image_scale)
+    if options.image_format == "original":
+        w, h = IMAGE_WIDTH, IMAGE_HEIGHT
+        # the files themselves are stored: the capacity is the largest one (a stat per image)
+        largest = max((_file_bytes(cam.path) for s in index.samples for cam in s.cameras), default=1)
+        jpeg_capacity = -(-largest // 4096) * 4096
+    else:
+        w, h = stored_image_size(IMAGE_WIDTH, IMAGE_HEIGHT, options.image_scale)
+        jpeg_capacity = -(-(w * h * 3 // 2) // 4096) * 4096  # half the raw size: q95 JPEGs stay far below
     for sample in index.samples:
         for cam in sample.cameras:
             if (cam.width, cam.height) != (IMAGE_WIDTH, IMAGE_HEIGHT):
@@ -322,10 +335,17 @@ def build_layout(index: NuScenesIndex, options: PrepareOptions) -> StoreLayout:
         image_size=(w, h),
         radar_capacity=radar_capacity(options.radar_sweeps),
         box_capacity=max(32, -(-max_boxes // 32) * 32),
-        jpeg_capacity=-(-(w * h * 3 // 2) // 4096) * 4096,  # half the raw size: q95 JPEGs stay far below
+        jpeg_capacity=jpeg_capacity,
         categories=tuple(categories),
         scene_names=tuple(s.name for s in index.scenes),
     )
+
+
+def _file_bytes(path: str) -> int:
+    try:
+        return os.path.getsize(path)
+    except OSError:  # a missing file fails (or is skipped) when its sample is prepared
+        return 0
 
 
 def store_attrs(index: NuScenesIndex, options: PrepareOptions, layout: StoreLayout) -> dict:
@@ -348,7 +368,10 @@ def store_attrs(index: NuScenesIndex, options: PrepareOptions, layout: StoreLayo
         "camera_order": list(CAMERA_ORDER),
         "radar_order": list(RADAR_ORDER),
         "image_size": list(layout.image_size),
-        "image_pixel_convention": "pixel centres at integer coordinates; K of the stored image",
+        "image_format": options.image_format,
+        "stored_image_scale": list(stored_image_scale((IMAGE_WIDTH, IMAGE_HEIGHT), options.image_format, options.image_scale)),
+        "image_pixel_convention": ("pixel centres at integer coordinates; K of the stored image; original pixel -> stored "
+                                   "pixel is a scaling by stored_image_scale about the image edges"),
         "radar": {
             "point_columns": list(RADAR_POINT_COLUMNS),
             "feature_names": list(RADAR_FEATURE_NAMES),

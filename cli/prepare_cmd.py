@@ -21,8 +21,9 @@ def prepare_command(
     radar_sweeps: int = typer.Option(7, "--radar-sweeps", help="Sweeps accumulated per radar (key frame and older ones)."),
     radar_min_distance: float = typer.Option(1.0, "--radar-min-distance", help="Drop returns with |x| and |y| below this (m, sensor frame), the devkit's square rule."),
     object_motion_compensation: bool = typer.Option(True, "--object-motion-compensation/--no-object-motion-compensation", help="Move each return to t_ref: x, y += v_comp * dt."),
-    image_scale: float = typer.Option(0.625, "--image-scale", help="Stored image size relative to 1600x900 (0.625 = 1000x562, the top of CaR1's zoom range)."),
-    jpeg_quality: int = typer.Option(95, "--jpeg-quality", help="JPEG quality of stored images."),
+    image_format: str = typer.Option(PrepareOptions.image_format, "--image-format", help="original: store the dataroot's JPEG files unchanged (no decode, no generation loss; the loader decodes them at a reduced scale); jpeg: decode at --image-scale and re-encode at --jpeg-quality."),
+    image_scale: float = typer.Option(0.625, "--image-scale", help="--image-format jpeg: stored size relative to 1600x900; multiples of 1/8 decode straight to it (0.625 = 5/8: 1000x563, the top of CaR1's zoom range)."),
+    jpeg_quality: int = typer.Option(95, "--jpeg-quality", help="--image-format jpeg: JPEG quality of stored images."),
     samples_per_shard: int = typer.Option(32, "--samples-per-shard", help="Samples per shard file (one worker writes a whole shard)."),
     workers: int = typer.Option(os.cpu_count() or 1, "--workers", help="Worker processes (default: cores)."),
     on_error: str = typer.Option("fail", "--on-error", help="fail: stop at a bad file (store stays resumable); skip: leave the sample out and list it."),
@@ -38,7 +39,7 @@ def prepare_command(
     options = PrepareOptions(
         dataroot=str(dataroot), version=version, split=split, out=str(out), radar_sweeps=radar_sweeps,
         radar_min_distance=radar_min_distance, object_motion_compensation=object_motion_compensation,
-        image_scale=image_scale, jpeg_quality=jpeg_quality, samples_per_shard=samples_per_shard, workers=workers,
+        image_format=image_format, image_scale=image_scale, jpeg_quality=jpeg_quality, samples_per_shard=samples_per_shard, workers=workers,
         on_error=on_error, missing_sweeps=missing_sweeps, limit=limit, overwrite=overwrite,
         vehicle_categories=tuple(c.strip() for c in vehicle_categories.split(",") if c.strip()) if vehicle_categories else None,
     )

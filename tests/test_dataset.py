@@ -10,13 +10,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import simplejpeg
 import torch
 
 from car1_data.augment import ImageAugParams, denormalise_to_rgb, image_pixel_transform
 from car1_data.conventions import GRID_200, GRID_256, RADAR_FEATURE_NAMES, RADAR_POINT_COLUMNS
 from car1_data.dataset import Car1Dataset
 from car1_data.errors import Car1InputError
-from car1_data.images import decode_jpeg
+from car1_data.images import decode_jpeg, scale_matrix
 from car1_data.loader import collate, make_loader
 from car1_data.store import open_store
 
@@ -171,9 +172,12 @@ def test_eval_image_is_the_fixed_resize_and_crop(store, group) -> None:
     dataset = Car1Dataset(store, augment=False)
     sample = dataset[2]
     row = int(dataset.rows[2])
-    stored_size = tuple(int(v) for v in group["camera/image_size"][row, 0])
-    expected = image_pixel_transform(ImageAugParams(0.5475, (38, 172, 838, 492), False, 0.0), stored_size)
-    np.testing.assert_allclose(sample["image_transform"], np.broadcast_to(expected, (6, 3, 3)), atol=1e-6)
+    # A·K is the eval resize and crop of the original 1600x900 image with its own K, whatever the
+    # store's scale and the loader's decode scale
+    K_original = np.linalg.inv(scale_matrix(*group.attrs["car1"]["stored_image_scale"])) @ group["camera/intrinsics"][row]
+    expected = image_pixel_transform(ImageAugParams(0.5475, (38, 172, 838, 492), False, 0.0), (1600, 900)) @ K_original
+    AK = sample["image_transform"].astype(np.float64) @ sample["intrinsics"].astype(np.float64)
+    np.testing.assert_allclose(AK, expected, rtol=1e-5, atol=1e-3)
     np.testing.assert_array_equal(sample["bev_transform"], np.eye(4, dtype=np.float32))
     assert sample["images"].shape == (6, 3, 320, 800)
 
@@ -204,9 +208,14 @@ def test_device_warp_of_stored_images_equals_the_loader_warp(store, group) -> No
     samples = [for_device[(2, i)] for i in (0, 1)]
     row = int(for_device.rows[0])
     stored = samples[0]["stored_images"]
-    assert "images" not in samples[0] and stored.shape == (6, 562, 1000, 3) and stored.dtype == np.uint8
+    # both formats ship 1000x563 for the train resize (up to 0.625 of 1600x900): 5/8 of the
+    # original files, or prepare's 5/8 images whole
+    assert "images" not in samples[0] and stored.shape == (6, 563, 1000, 3) and stored.dtype == np.uint8
     blob = np.asarray(group["camera/jpeg"][row, 3, : int(group["camera/jpeg_size"][row, 3])])
-    np.testing.assert_array_equal(stored[3], cv2.cvtColor(cv2.imdecode(blob, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB))
+    reference = cv2.cvtColor(cv2.imdecode(blob, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    if reference.shape != stored[3].shape:  # the original file: libjpeg-turbo's 5/8 decode of it
+        reference = simplejpeg.decode_jpeg(blob.tobytes(), "RGB", min_width=1000, min_height=563)
+    np.testing.assert_array_equal(stored[3], reference)
     reference = collate([on_cpu[(2, i)] for i in (0, 1)])
     batch = collate(samples)
     for key in ("image_transform", "cam_to_ego", "target_200", "radar_points"):

@@ -21,7 +21,7 @@ from pyquaternion import Quaternion
 
 from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, RADAR_ORDER, RADAR_POINT_COLUMNS
 from car1_data.errors import Car1InputError
-from car1_data.images import resize_matrix
+from car1_data.images import scale_matrix
 from car1_data.prepare import PrepareOptions, prepare, progress_path
 from car1_data.radar_accumulate import encode_radar_features
 from car1_data.store import decode_token, open_store, read_car1_attrs
@@ -68,7 +68,7 @@ def test_store_describes_itself(stores):
     assert meta["radar"]["point_columns"] == list(RADAR_POINT_COLUMNS) and len(meta["radar"]["feature_names"]) == 42
     assert meta["grids"]["200"]["resolution"] == 0.5 and meta["grids"]["256"]["x0"] == -51.2
     assert meta["options"]["radar_sweeps"] == 1 and len(meta["options_hash"]) == 16
-    assert meta["image_size"] == [1000, 562]
+    assert meta["image_size"] == {"original": [1600, 900], "jpeg": [1000, 563]}[meta["image_format"]]
     assert omc["radar/points"].shape == (LIMIT, 5 * 1 * 125, 20)
     # one sample per chunk, CRC32C on every array
     for name in ("radar/points", "bev/vehicle_200", "camera/jpeg", "sample/token"):
@@ -221,7 +221,8 @@ def test_masks_equal_shapely_rasterisation(stores, real_nusc, grid):
 def test_box_centres_project_like_devkit_scaled_to_stored_size(stores, real_nusc):
     omc, _ = stores
     w, h = omc.attrs["car1"]["image_size"]
-    S = resize_matrix((1600, 900), (w, h))
+    scale = omc.attrs["car1"]["stored_image_scale"]  # exactly 5/8 (1000x563, a half row) or 1 (the files)
+    S = scale_matrix(*scale)
     checked = 0
     for s in range(0, LIMIT, 3):
         token = decode_token(omc["sample/token"][s])
@@ -241,13 +242,15 @@ def test_box_centres_project_like_devkit_scaled_to_stored_size(stores, real_nusc
                 ours = K_all[c] @ p
                 np.testing.assert_allclose(ours[:2] / ours[2], theirs[:2], atol=2e-3)  # float32 box centres
                 checked += 1
-        # the stored image is the original resized: compare against an independent resize
+        # the stored image is the original scaled: compare against an independent resize at that exact
+        # scale (the top 896 rows: a whole number of stored rows at any M/8)
         original = cv2.imread(str(Path(real_nusc.dataroot) / real_nusc.get("sample_data", rec["data"]["CAM_FRONT"])["filename"]))
         size = int(omc["camera/jpeg_size"][s][1])
         stored = cv2.imdecode(omc["camera/jpeg"][s][1][:size], cv2.IMREAD_COLOR)
         assert stored.shape == (h, w, 3)
-        reference = cv2.resize(original, (w, h), interpolation=cv2.INTER_AREA)
-        psnr = cv2.PSNR(stored, reference)
+        rows = round(896 * scale[1])
+        reference = cv2.resize(original[:896], (w, rows), interpolation=cv2.INTER_AREA)
+        psnr = cv2.PSNR(np.ascontiguousarray(stored[:rows]), reference)
         assert psnr > 35, psnr
     assert checked > 50
 
