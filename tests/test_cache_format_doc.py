@@ -63,7 +63,8 @@ def test_reading_example_runs_and_reads_the_right_things(small_store):
     expected_token = bytes(group["sample/token"][0]).decode("ascii")
     assert namespace["token"] == expected_token and re.fullmatch(r"[0-9a-f]{32}", namespace["token"])
     image = namespace["image"]
-    assert image.shape == (562, 1000, 3) and image.dtype == np.uint8
+    w, h = group.attrs["car1"]["image_size"]  # 1600x900 (--image-format original) or 1000x563 (jpeg at 5/8)
+    assert image.shape == (h, w, 3) and (w, h) in ((1600, 900), (1000, 563)) and image.dtype == np.uint8
     cam = 1  # CAM_FRONT in the fixed camera order
     assert np.array_equal(image, decode_jpeg(group["camera/jpeg"][0, cam, : group["camera/jpeg_size"][0, cam]]))
     points = namespace["points"]

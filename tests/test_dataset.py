@@ -13,11 +13,11 @@ import pytest
 import simplejpeg
 import torch
 
-from car1_data.augment import ImageAugParams, denormalise_to_rgb, image_pixel_transform
+from car1_data.augment import ImageAugParams, denormalise_to_rgb, image_pixel_transform, warp_image
 from car1_data.conventions import GRID_200, GRID_256, RADAR_FEATURE_NAMES, RADAR_POINT_COLUMNS
 from car1_data.dataset import Car1Dataset
 from car1_data.errors import Car1InputError
-from car1_data.images import decode_jpeg, scale_matrix
+from car1_data.images import decode_scaled, scale_matrix
 from car1_data.loader import collate, make_loader
 from car1_data.store import open_store
 
@@ -131,7 +131,10 @@ def _colour_error(dataset: Car1Dataset, group, sample: dict, index: int, cam: in
     """Mean |colour| difference between the network image at the augmented projection of 3D
     points and the stored image at their unaugmented projection."""
     row = int(dataset.rows[index])
-    stored = decode_jpeg(group["camera/jpeg"][row, cam, : int(group["camera/jpeg_size"][row, cam])])
+    # the image as the loader decoded it: at M/8 of the stored size (the sample's K says which M)
+    eighths = round(8 * float(sample["intrinsics"][cam][0, 0]) / dataset.tables.intrinsics[row, cam][0, 0])
+    blob = group["camera/jpeg"][row, cam, : int(group["camera/jpeg_size"][row, cam])]
+    stored = decode_scaled(blob.tobytes(), tuple(int(v) for v in group["camera/image_size"][row, cam]), eighths)
     p_aug, q = _network_points(sample, cam, np.random.default_rng(seed))
     # the net side: project with A·K and the augmented cam_to_ego (q by construction; checked)
     AK = sample["image_transform"][cam].astype(np.float64) @ sample["intrinsics"][cam].astype(np.float64)
@@ -139,7 +142,7 @@ def _colour_error(dataset: Car1Dataset, group, sample: dict, index: int, cam: in
     # the unaugmented side: undo M, project with K and the stored cam_to_ego
     M = sample["bev_transform"].astype(np.float64)
     p_ref = (np.linalg.inv(M) @ np.column_stack([p_aug, np.ones(len(p_aug))]).T).T[:, :3]
-    K = dataset.tables.intrinsics[row, cam] if K_for_stored is None else K_for_stored
+    K = scale_matrix(eighths / 8, eighths / 8) @ (dataset.tables.intrinsics[row, cam] if K_for_stored is None else K_for_stored)
     s = _project(p_ref, dataset.tables.cam_to_ego[row, cam], K).astype(np.float32)
     inside = (s[:, 0] >= 0) & (s[:, 0] <= stored.shape[1] - 1) & (s[:, 1] >= 0) & (s[:, 1] <= stored.shape[0] - 1)
     assert inside.sum() > 100
@@ -218,8 +221,15 @@ def test_device_warp_of_stored_images_equals_the_loader_warp(store, group) -> No
     np.testing.assert_array_equal(stored[3], reference)
     reference = collate([on_cpu[(2, i)] for i in (0, 1)])
     batch = collate(samples)
-    for key in ("image_transform", "cam_to_ego", "target_200", "radar_points"):
+    for key in ("cam_to_ego", "target_200", "radar_points"):
         assert torch.equal(batch[key], reference[key]), key
+    # the CPU path may decode a camera at another M/8 (its own resize), so A and K differ there; A·K does not
+    torch.testing.assert_close(batch["image_transform"].double() @ batch["intrinsics"].double(),
+                               reference["image_transform"].double() @ reference["intrinsics"].double(), rtol=1e-5, atol=1e-3)
+    # the images: OpenCV's warp of the very images shipped, with the very A
+    reference["images"] = torch.from_numpy(np.stack([
+        [warp_image(s["stored_images"][cam], s["image_transform"][cam].astype(np.float64), (800, 320)).transpose(2, 0, 1)
+         for cam in range(6)] for s in samples]))
     finished = finish_images(batch, (800, 320))
     assert "stored_images" not in finished and finished["images"].shape == (2, 6, 3, 320, 800)
     grey = finished["images"] * torch.tensor(IMAGENET_STD).view(3, 1, 1) * 255 + torch.tensor(IMAGENET_MEAN).view(3, 1, 1) * 255

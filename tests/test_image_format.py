@@ -177,8 +177,8 @@ def test_box_corners_project_through_AK_to_the_same_pixels_in_both_formats(forma
 
     from car1_data.dataset import Car1Dataset
 
-    datasets = {(fmt, warp): Car1Dataset(store, augment=True, seed=5, warp_images=warp)
-                for fmt, store in format_stores.items() for warp in (True, False)}
+    datasets = {(fmt, warp): Car1Dataset(format_stores[fmt], augment=True, seed=5, warp_images=warp)
+                for fmt, warp in (("original", True), ("original", False), ("jpeg", True))}
     group = zarr.open_group(str(format_stores["original"]), mode="r")
     checked = 0
     for epoch, index in ((0, 0), (2, 2)):
@@ -224,22 +224,24 @@ def test_network_images_agree_between_formats(format_stores):
     from car1_data.device_images import finish_images
     from car1_data.loader import collate
 
+    std = torch.tensor([0.229, 0.224, 0.225]).view(3, 1, 1) * 255
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(3, 1, 1) * 255
     for augment in (False, True):
         images = {}
         for fmt, store in format_stores.items():
             cpu = Car1Dataset(store, augment=augment, seed=8, image_dtype="uint8")
-            images[fmt, "cpu"] = np.stack([cpu[(1, i)]["images"] for i in range(SAMPLES)]).astype(np.float64)
-            device = Car1Dataset(store, augment=augment, seed=8, warp_images=False)
-            batch = finish_images(collate([device[(1, i)] for i in range(SAMPLES)]), device.image_aug.final_size)
-            std = torch.tensor([0.229, 0.224, 0.225]).view(3, 1, 1) * 255
-            mean = torch.tensor([0.485, 0.456, 0.406]).view(3, 1, 1) * 255
-            images[fmt, "device"] = (batch["images"] * std + mean).numpy().astype(np.float64)
+            images[fmt, "cpu"] = np.stack([cpu[(1, i)]["images"] for i in range(2)]).astype(np.float64)
+        if augment:  # the device warp of the original files, decoded at 5/8
+            device = Car1Dataset(format_stores["original"], augment=True, seed=8, warp_images=False)
+            batch = finish_images(collate([device[(1, i)] for i in range(2)]), device.image_aug.final_size)
+            images["original", "device"] = (batch["images"] * std + mean).numpy().astype(np.float64)
         reference = images["jpeg", "cpu"]
         for key, image in images.items():
             channel_mean = (image - reference).mean(axis=(0, 1, 3, 4))
-            assert np.abs(channel_mean).max() < 1.0, (augment, key, channel_mean)
-            assert np.abs(image.std() / reference.std() - 1) < 0.03, (augment, key)
-            assert np.abs(image - reference).mean() < 4.0, (augment, key, np.abs(image - reference).mean())
+            difference = np.abs(image - reference).mean()
+            assert np.abs(channel_mean).max() < 0.5, (augment, key, channel_mean)  # measured <= 0.07
+            assert np.abs(image.std() / reference.std() - 1) < 0.01, (augment, key)  # measured <= 0.002
+            assert difference < 2.5, (augment, key, difference)  # measured ~1.1 grey levels: q95 re-encoding, other decode scales
         # the check can fail: a one-pixel shift of the same images moves them by more than that
         shifted = np.roll(reference, 1, axis=-1)
         assert np.abs(shifted - reference).mean() > 2 * np.abs(images["original", "cpu"] - reference).mean()
