@@ -37,7 +37,7 @@ from car1_data.conventions import (
     BevGrid,
 )
 from car1_data.errors import Car1InputError
-from car1_data.images import covering_eighths, resize_matrix, scale_matrix
+from car1_data.images import SIMD_EIGHTHS, covering_eighths, resize_matrix, scale_matrix
 from car1_data.labels import rasterise_vehicle_labels
 
 # --------------------------------------------------------------------------- configuration
@@ -150,10 +150,13 @@ def eval_image_augmentation(config: ImageAugConfig) -> ImageAugParams:
     return ImageAugParams(config.eval_resize, tuple(config.eval_crop), False, 0.0)
 
 
-def decode_eighths(resize: float, image_scale: tuple[float, float]) -> int:
+def decode_eighths(resize: float, image_scale: tuple[float, float], fastest: bool = False) -> int:
     """M of the smallest DCT-scaled decode (M/8) of an image stored at ``image_scale`` (sx, sy)
-    of the original that still has the resolution of a resize by ``resize`` of the original."""
-    return covering_eighths(max(resize / image_scale[0], resize / image_scale[1]))
+    of the original that still has the resolution of a resize by ``resize`` of the original;
+    ``fastest``: the smallest among libjpeg-turbo's SIMD scales 1/8, 1/4, 1/2, 1 (the others
+    decode slower than the full size: images.SIMD_EIGHTHS)."""
+    allowed = SIMD_EIGHTHS if fastest else tuple(range(1, 9))
+    return covering_eighths(max(resize / image_scale[0], resize / image_scale[1]), allowed)
 
 
 def image_pixel_transform(params: ImageAugParams, stored_size: tuple[int, int],

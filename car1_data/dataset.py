@@ -459,8 +459,9 @@ class Car1Dataset(Dataset):
             images = np.empty((len(CAMERA_ORDER), 3, fh, fw), dtype=self.image_dtype)
             warped = self._buffer("warped", (fh, fw, 3))
             for cam, params in enumerate(image_params):
-                # the cheapest decode that still covers this camera's resize (e.g. 1/2 for resize < 0.5 of an original)
-                eighths = decode_eighths(params.resize, self.image_scale)
+                # the cheapest decode that still covers this camera's resize: 1/2 of an original file for
+                # resize < 0.5, else whole (libjpeg-turbo's 5/8..7/8 decode slower than the full size)
+                eighths = decode_eighths(params.resize, self.image_scale, fastest=True)
                 stored = self.decode_image(blobs[cam, : sizes[cam]], row, cam, eighths=eighths)
                 transforms[cam] = image_pixel_transform(params, (stored.shape[1], stored.shape[0]),
                                                         image_scale=self.decoded_scale(eighths))

@@ -64,10 +64,17 @@ def dct_eighths(scale: float) -> int | None:
     return int(m) if 1 <= m <= 8 and abs(scale * 8 - m) < 1e-6 else None
 
 
-def covering_eighths(scale: float) -> int:
-    """The smallest M in 1..8 with M/8 >= ``scale``: the cheapest DCT-scaled decode that still
-    has at least the resolution asked for (8 = full size for any scale >= 1)."""
-    return min(8, max(1, math.ceil(scale * 8 - _EPS)))
+# libjpeg-turbo has SIMD inverse DCTs only for these M/8; its 5/8, 6/8 and 7/8 decodes are plain
+# C and were measured here at 1.6x (5/8 of a 1600x900 file) to 2x (7/8 of a 1000x563 one) the
+# time of the full-size decode, 1/2 at about the full decode's time or less
+SIMD_EIGHTHS = (1, 2, 4, 8)
+
+
+def covering_eighths(scale: float, allowed: tuple[int, ...] = tuple(range(1, 9))) -> int:
+    """The smallest M of ``allowed`` (in 1..8, 8 among them) with M/8 >= ``scale``: the
+    smallest DCT-scaled decode that still has the resolution asked for (8: full size)."""
+    needed = math.ceil(scale * 8 - _EPS)
+    return min([m for m in allowed if m >= needed] or [8])
 
 
 def dct_scaled_size(size: tuple[int, int], eighths: int) -> tuple[int, int]:

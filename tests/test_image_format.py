@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 import simplejpeg
 
-from car1_data.augment import image_pixel_transform
+from car1_data.augment import decode_eighths, image_pixel_transform
 from car1_data.conventions import CAMERA_ORDER
 from car1_data.images import (
+    SIMD_EIGHTHS,
     covering_eighths,
     dct_eighths,
     decode_scaled,
@@ -72,6 +73,10 @@ def test_stored_sizes_and_decode_scales():
     assert stored_image_size(W, H, 0.6) == (960, 540)  # not a multiple of 1/8: resized
     assert dct_eighths(0.625) == 5 and dct_eighths(0.6) is None and dct_eighths(1.0) == 8
     assert [covering_eighths(x) for x in (0.1, 0.125, 0.47, 0.5, 0.5475, 0.625, 0.7, 1.0, 1.3)] == [1, 1, 4, 4, 5, 5, 6, 8, 8]
+    # the CPU warp's choice: libjpeg-turbo's SIMD scales only (its 5/8..7/8 decode slower than the full size)
+    assert [covering_eighths(x, SIMD_EIGHTHS) for x in (0.1, 0.2, 0.47, 0.5, 0.5475, 0.625, 0.8)] == [1, 2, 4, 4, 8, 8, 8]
+    assert decode_eighths(0.47, (1.0, 1.0), fastest=True) == 4 and decode_eighths(0.47, (0.625, 0.625), fastest=True) == 8
+    assert decode_eighths(0.625, (1.0, 1.0)) == 5 and decode_eighths(0.5475, (0.625, 0.625)) == 8
 
 
 def _textured_jpeg(path: Path) -> None:
@@ -245,3 +250,15 @@ def test_network_images_agree_between_formats(format_stores):
         # the check can fail: a one-pixel shift of the same images moves them by more than that
         shifted = np.roll(reference, 1, axis=-1)
         assert np.abs(shifted - reference).mean() > 2 * np.abs(images["original", "cpu"] - reference).mean()
+
+
+def test_unknown_image_format_is_one_clear_line():
+    from car1_data.errors import Car1InputError
+    from car1_data.prepare import PrepareOptions
+
+    with pytest.raises(Car1InputError, match=r"^--image-format png: choose original or jpeg$"):
+        PrepareOptions(dataroot="d", version="v", split="val", out="o", image_format="png").validate()
+    # the format is a content option: a store made with the other one is not resumed as if it were the same
+    a = PrepareOptions(dataroot="d", version="v", split="val", out="o", image_format="original")
+    b = PrepareOptions(dataroot="d", version="v", split="val", out="o", image_format="jpeg")
+    assert a.content_options()["image_format"] == "original" and a.options_hash() != b.options_hash()
