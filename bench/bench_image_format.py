@@ -28,7 +28,8 @@ def gpu_warp_ratio(rates: dict) -> float:
                rates["stored", "2 threads"] / rates["devkit", 2])
 
 
-def choose(prepare_results: list[dict], loader_results: dict) -> tuple[str, list[str]]:
+def choose(prepare_results: list[dict], loader_results: dict) -> tuple[str, str, list[str]]:
+    """(format, why, table rows)."""
     formats = list(prepare_results[0]["formats"])
     rate = {fmt: [r["formats"][fmt]["car1_rate"] for r in prepare_results] for fmt in formats}
     ratio = {fmt: [gpu_warp_ratio(m["rates"][fmt]) for m in loader_results.values()] for fmt in formats}
@@ -40,8 +41,10 @@ def choose(prepare_results: list[dict], loader_results: dict) -> tuple[str, list
                      + " / ".join(f"{v:.1f}x" for v in ratio[fmt]) + f" | {'yes' if min(ratio[fmt]) >= GOAL else 'no'} |")
     for fmt in ranked:
         if min(ratio[fmt]) >= GOAL:
-            return fmt, lines
-    return max(formats, key=lambda f: min(ratio[f])), lines  # none meets the goal: the faster loader
+            why = "the faster prepare" + (" that meets the loader goal" if fmt != ranked[0] else ", and it meets the loader goal")
+            return fmt, why, lines
+    best = max(formats, key=lambda f: min(ratio[f]))
+    return best, f"neither meets the {GOAL:.0f}x loader goal on every data set here, so the one whose loader comes closest", lines
 
 
 def main() -> None:
@@ -51,7 +54,7 @@ def main() -> None:
     args = parser.parse_args()
     prepare_results = bench_prepare.main()
     loader_results = bench_loader.main(["--samples", str(args.samples), "--rounds", str(args.rounds), "--rss-epochs", "0"])
-    chosen, rows = choose(prepare_results, loader_results)
+    chosen, why, rows = choose(prepare_results, loader_results)
     names = " / ".join(r["name"].split(" (")[0] for r in prepare_results)
     markdown = "\n".join([
         "## Default image format (`car1 prepare --image-format`)",
@@ -65,7 +68,7 @@ def main() -> None:
         "| --- | --- | --- | --- |",
         *rows,
         "",
-        f"Chosen default: **`{chosen}`**.",
+        f"Chosen default: **`{chosen}`** ({why}).",
     ])
     write_section("image_format", markdown)
     print(markdown)
