@@ -19,8 +19,7 @@ then empty, yet connected to every parameter: see ``zeros_through``).
 """
 from __future__ import annotations
 
-import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -40,10 +39,11 @@ def offsets_to_counts(offsets: torch.Tensor) -> torch.Tensor:
     return torch.diff(offsets, prepend=offsets.new_zeros(1))
 
 
-def offsets_to_batch(offsets: torch.Tensor) -> torch.Tensor:
-    """(B,) cumulative end indices -> (N,) sample index of every point."""
+def offsets_to_batch(offsets: torch.Tensor, total: int | None = None) -> torch.Tensor:
+    """(B,) cumulative end indices -> (N,) sample index of every point. ``total`` (N, which the
+    caller knows from the points' shape) spares the host read of the output size."""
     counts = offsets_to_counts(offsets)
-    return torch.repeat_interleave(torch.arange(len(offsets), device=offsets.device), counts)
+    return torch.repeat_interleave(torch.arange(len(offsets), device=offsets.device), counts, output_size=total)
 
 
 def zeros_through(module: nn.Module, like: torch.Tensor, shape: tuple[int, ...]) -> torch.Tensor:
@@ -63,9 +63,67 @@ def zeros_through(module: nn.Module, like: torch.Tensor, shape: tuple[int, ...])
     return zeros + anchor
 
 
-def voxel_keys(batch: torch.Tensor, coords: torch.Tensor, extent: int) -> torch.Tensor:
-    """Unique int64 key of (sample, x, y, z) for coordinates in [0, extent)."""
-    return ((batch * extent + coords[..., 0]) * extent + coords[..., 1]) * extent + coords[..., 2]
+# Bits per coordinate in a voxel key: coordinates below 2**16 (26 km at 0.4 m voxels), the sample
+# index above them. A fixed width needs no host read of the coordinates' extent, and sorted keys
+# order voxels by (sample, x, y, z) whatever the width.
+KEY_BITS = 16
+COORD_LIMIT = 1 << KEY_BITS
+
+
+def voxel_keys(batch: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
+    """Unique int64 key of (sample, x, y, z) for coordinates in [0, COORD_LIMIT)."""
+    return (batch << (3 * KEY_BITS)) | (coords[..., 0] << (2 * KEY_BITS)) | (coords[..., 1] << KEY_BITS) | coords[..., 2]
+
+
+def _first_of_runs(sorted_keys: torch.Tensor) -> torch.Tensor:
+    first = torch.ones_like(sorted_keys, dtype=torch.bool)
+    first[1:] = sorted_keys[1:] != sorted_keys[:-1]
+    return first
+
+
+def unique_inverse(keys: torch.Tensor) -> torch.Tensor:
+    """(N,) index of each key among the sorted distinct keys: ``torch.unique``'s inverse, without
+    its host read of how many distinct keys there are."""
+    sorted_keys, perm = torch.sort(keys)
+    rank = torch.cumsum(_first_of_runs(sorted_keys), 0) - 1
+    return torch.empty_like(rank).scatter_(0, perm, rank)
+
+
+@dataclass(frozen=True)
+class LevelSizes:
+    """The host-side sizes of one batch's U-Net levels (level s: voxel coordinates >> s)."""
+
+    counts: tuple[tuple[int, ...], ...]  # [level][sample] voxels
+    device_counts: torch.Tensor  # (levels, B) the same, on the device
+    max_coord: int  # largest level-0 voxel coordinate
+
+    def total(self, level: int) -> int:
+        return sum(self.counts[level])
+
+    def depth(self, level: int) -> int:
+        """Bits per axis of the level's coordinates: its serialisation depth (at least 1)."""
+        return max((self.max_coord >> level).bit_length(), 1)
+
+
+def measure_levels(coords: torch.Tensor, batch: torch.Tensor, num_samples: int, levels: int) -> LevelSizes:
+    """Voxels per sample at every level and the largest coordinate, read from the device in ONE
+    transfer: PTv3's host synchronisation of a batch. ``coords`` (N, 3), non-negative, may be
+    points' voxel coordinates (duplicates count once) or the voxels themselves."""
+    if coords.shape[0] == 0:
+        zeros = torch.zeros(levels, num_samples, dtype=torch.long, device=coords.device)
+        return LevelSizes(tuple((0,) * num_samples for _ in range(levels)), zeros, 0)
+    per_level = []
+    for s in range(levels):
+        sorted_keys, perm = torch.sort(voxel_keys(batch, coords >> s))
+        first = _first_of_runs(sorted_keys).long()
+        per_level.append(torch.zeros(num_samples, dtype=torch.long, device=coords.device).index_add_(0, batch[perm], first))
+    device_counts = torch.stack(per_level)
+    host = torch.cat([device_counts.flatten(), coords.max().view(1)]).tolist()
+    if host[-1] >= COORD_LIMIT:
+        raise ValueError(f"radar points span {host[-1] + 1} voxels along an axis, more than the {COORD_LIMIT} a voxel "
+                         "key holds: check that the points are in metres (ref frame)")
+    counts = tuple(tuple(host[s * num_samples:(s + 1) * num_samples]) for s in range(levels))
+    return LevelSizes(counts, device_counts, host[-1])
 
 
 # --------------------------------------------------------------------------- grid sampling
@@ -77,28 +135,35 @@ class Voxels:
     batch: torch.Tensor  # (M,) int64
     feat: torch.Tensor  # (M, F) mean of the features of the voxel's points
     point_to_voxel: torch.Tensor  # (N,) voxel of every input point
+    sizes: LevelSizes  # voxels per sample at every level: what PTv3 needs to know on the host
 
 
 def grid_sample_points(
-    xyz: torch.Tensor, feat: torch.Tensor, batch: torch.Tensor, grid_size: float, origin: tuple[float, float, float]
+    xyz: torch.Tensor, feat: torch.Tensor, batch: torch.Tensor, grid_size: float, origin: tuple[float, float, float],
+    num_samples: int | None = None, levels: int = 1,
 ) -> Voxels:
-    """Voxelise points: one voxel per occupied (sample, cell); features averaged.
+    """Voxelise points: one voxel per occupied (sample, cell); features averaged. ``levels``:
+    the U-Net levels ``sizes`` describes (PTv3's stages); ``num_samples`` defaults to the
+    largest sample index + 1 (a host read the training step avoids by passing it).
 
     Averaging (rather than keeping one random point, as Pointcept's GridSample transform does)
     keeps every radar return's information and is deterministic.
     """
-    origin_t = torch.tensor(origin, dtype=torch.float64, device=xyz.device)
-    coords = torch.floor((xyz[:, :3].double() - origin_t) / grid_size).long()
+    if num_samples is None:
+        num_samples = int(batch.max()) + 1 if batch.numel() else 0
+    # the origin as Python floats: a tensor made of host values would be a host-to-device copy
+    shifted = torch.stack([xyz[:, axis].double() - float(origin[axis]) for axis in range(3)], 1)
+    coords = torch.floor(shifted / grid_size).long()
     coords = coords - coords.min(0).values  # non-negative for keys and codes; only differences matter
-    extent = int(coords.max()) + 1
-    keys = voxel_keys(batch, coords, extent)
-    _, inverse, counts = torch.unique(keys, return_inverse=True, return_counts=True)
-    m = counts.shape[0]
+    sizes = measure_levels(coords, batch, num_samples, levels)
+    m = sizes.total(0)
+    inverse = unique_inverse(voxel_keys(batch, coords))
     summed = feat.new_zeros((m, feat.shape[1])).index_add_(0, inverse, feat)
-    mean = summed / counts.unsqueeze(1).to(feat.dtype)
+    counts = feat.new_zeros(m).index_add_(0, inverse, feat.new_ones(inverse.shape[0]))
+    mean = summed / counts.unsqueeze(1)
     vox_coords = coords.new_zeros((m, 3)).index_copy_(0, inverse, coords)
     vox_batch = batch.new_zeros(m).index_copy_(0, inverse, batch)
-    return Voxels(vox_coords, vox_batch, mean, inverse)
+    return Voxels(vox_coords, vox_batch, mean, inverse, sizes)
 
 
 # --------------------------------------------------------------------------- serialisation
@@ -163,19 +228,15 @@ def serialization_code(coords: torch.Tensor, batch: torch.Tensor, order: str, de
     return (batch << (3 * depth)) | code
 
 
-def coordinate_depth(coords: torch.Tensor) -> int:
-    """Bits per axis needed for these coordinates (at least 1)."""
-    return max(int(coords.max()).bit_length(), 1) if coords.numel() else 1
-
-
 # --------------------------------------------------------------------------- sparse convolution
 
 
 def kernel_offsets(kernel_size: int, device: torch.device) -> torch.Tensor:
-    """(k**3, 3) int64 neighbour offsets, x slowest (the order of a dense conv3d kernel)."""
+    """(k**3, 3) int64 neighbour offsets, x slowest (the order of a dense conv3d kernel); made on
+    the device (a tensor of host values would be a host-to-device copy)."""
     r = kernel_size // 2
-    rng = range(-r, r + 1)
-    return torch.tensor(list(itertools.product(rng, rng, rng)), dtype=torch.long, device=device)
+    rng = torch.arange(-r, r + 1, device=device)
+    return torch.cartesian_prod(rng, rng, rng)
 
 
 def neighbour_table(coords: torch.Tensor, batch: torch.Tensor, kernel_size: int) -> torch.Tensor:
@@ -186,12 +247,10 @@ def neighbour_table(coords: torch.Tensor, batch: torch.Tensor, kernel_size: int)
     """
     n = coords.shape[0]
     offsets = kernel_offsets(kernel_size, coords.device)
-    extent = int(coords.max()) + 1 if n else 1
-    keys = voxel_keys(batch, coords, extent)
-    sorted_keys, perm = torch.sort(keys)
+    sorted_keys, perm = torch.sort(voxel_keys(batch, coords))
     neighbours = coords.unsqueeze(1) + offsets.unsqueeze(0)  # (N, k^3, 3)
-    in_range = ((neighbours >= 0) & (neighbours < extent)).all(-1)
-    nkeys = voxel_keys(batch.unsqueeze(1), neighbours.clamp(0, extent - 1), extent)
+    in_range = ((neighbours >= 0) & (neighbours < COORD_LIMIT)).all(-1)
+    nkeys = voxel_keys(batch.unsqueeze(1), neighbours.clamp(0, COORD_LIMIT - 1))
     pos = torch.searchsorted(sorted_keys, nkeys).clamp(max=max(n - 1, 0))
     found = in_range & (sorted_keys[pos] == nkeys)
     return torch.where(found, perm[pos], torch.full_like(pos, -1))
@@ -224,6 +283,49 @@ class SubMConv3d(nn.Module):
 # --------------------------------------------------------------------------- serialised points
 
 
+@dataclass(frozen=True)
+class PatchPartition:
+    """Patches of one level for one patch size K (see :func:`patch_partition`)."""
+
+    index: torch.Tensor  # (P, K) positions in the serialised sequence
+    valid: torch.Tensor  # (P, K) the slot is a real key (not padding)
+    kept: torch.Tensor  # (N,) flat slot (patch * K + slot) whose output each serialised position keeps
+
+
+def patch_partition(counts: tuple[int, ...], device_counts: torch.Tensor, patch_size: int) -> PatchPartition:
+    """Cut each sample's serialised positions into patches of ``patch_size``; ``counts``: points
+    per sample on the host, ``device_counts`` the same on the device (no host read here).
+
+    Patches are consecutive runs of K positions; a sample's last patch is its final K positions,
+    overlapping the one before, so that it has K real points (PTv3 likewise fills it from the
+    previous patch), and only its new points keep their output. A sample with fewer than K
+    points is one patch whose padding is masked.
+    """
+    device = device_counts.device
+    k = patch_size
+    total_patches = sum((c + k - 1) // k for c in counts)
+    samples = torch.arange(len(counts), device=device)
+    starts = torch.cumsum(device_counts, 0) - device_counts
+    n_patches = (device_counts + k - 1) // k  # 0 for an empty sample
+    sample = torch.repeat_interleave(samples, n_patches, output_size=total_patches)
+    first = torch.cumsum(n_patches, 0) - n_patches
+    local = torch.arange(total_patches, device=device) - first[sample]  # patch number in its sample
+    n = device_counts[sample]
+    last = local == n_patches[sample] - 1
+    begin = torch.where(last, (n - k).clamp(min=0), local * k)
+    position = begin.unsqueeze(1) + torch.arange(k, device=device).unsqueeze(0)  # (P, K) position within the sample
+    valid = position < n.unsqueeze(1)
+    index = starts[sample].unsqueeze(1) + torch.minimum(position, (n - 1).unsqueeze(1))
+    # where each serialised position keeps its output: patch pos // K, except that the last
+    # patch of a sample begins at max(n - K, 0)
+    point_sample = torch.repeat_interleave(samples, device_counts, output_size=sum(counts))
+    pos = torch.arange(point_sample.shape[0], device=device) - starts[point_sample]
+    own = pos // k
+    own_begin = torch.where(own == n_patches[point_sample] - 1, (device_counts[point_sample] - k).clamp(min=0), own * k)
+    kept = (first[point_sample] + own) * k + pos - own_begin
+    return PatchPartition(index, valid, kept)
+
+
 @dataclass
 class PointLevel:
     """The voxels of one U-Net level with everything its blocks share."""
@@ -233,48 +335,33 @@ class PointLevel:
     num_samples: int
     orders: torch.Tensor  # (n_orders, N): point indices sorted by each order's code
     cpe_table: torch.Tensor  # (N, k^3) neighbour table for the positional sparse conv
+    counts: tuple[int, ...]  # voxels per sample, on the host
+    device_counts: torch.Tensor  # (B,) the same on the device
+    partitions: dict[int, PatchPartition] = field(default_factory=dict)
 
-    @property
-    def counts(self) -> torch.Tensor:
-        return torch.bincount(self.batch, minlength=self.num_samples)
+    def partition(self, patch_size: int) -> PatchPartition:
+        """Patches of ``patch_size``, built once per level and size and shared by its blocks.
+        Small clouds: the patch shrinks to the largest sample rather than pad every patch."""
+        k = max(min(patch_size, max(self.counts, default=0)), 1)
+        if k not in self.partitions:
+            self.partitions[k] = patch_partition(self.counts, self.device_counts, k)
+        return self.partitions[k]
 
 
 def build_level(
-    coords: torch.Tensor, batch: torch.Tensor, num_samples: int, order_names: tuple[str, ...], shuffle: bool, cpe_kernel: int
+    coords: torch.Tensor, batch: torch.Tensor, num_samples: int, order_names: tuple[str, ...], shuffle: bool, cpe_kernel: int,
+    sizes: LevelSizes | None = None, level: int = 0,
 ) -> PointLevel:
-    depth = coordinate_depth(coords)
-    names = list(order_names)
-    if shuffle:  # PTv3 shuffles which order each block uses, per level, in training
-        names = [names[i] for i in torch.randperm(len(names)).tolist()]
-    orders = torch.stack([torch.argsort(serialization_code(coords, batch, name, depth)) for name in names])
-    return PointLevel(coords, batch, num_samples, orders, neighbour_table(coords, batch, cpe_kernel))
-
-
-def patch_partition(counts: torch.Tensor, patch_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Cut each sample's serialised positions into patches of ``patch_size``.
-
-    Returns ``index`` (P, K) into the serialised sequence, ``keep`` (P, K) (the slot writes its
-    output) and ``valid`` (P, K) (the slot is a real key). Patches are consecutive runs of K
-    positions; a sample's last patch is its final K positions, overlapping the one before, so that
-    it has K real points (PTv3 likewise fills it from the previous patch), and only its new points
-    keep their output. A sample with fewer than K points is one patch whose padding is masked.
-    """
-    device = counts.device
-    k = patch_size
-    starts = torch.cumsum(counts, 0) - counts
-    n_patches = torch.where(counts > 0, (counts + k - 1) // k, torch.zeros_like(counts))
-    sample = torch.repeat_interleave(torch.arange(len(counts), device=device), n_patches)
-    first = torch.cumsum(n_patches, 0) - n_patches
-    local = torch.arange(sample.shape[0], device=device) - first[sample]  # patch number in its sample
-    n = counts[sample]
-    last = local == n_patches[sample] - 1
-    begin = torch.where(last, (n - k).clamp(min=0), local * k)
-    slot = torch.arange(k, device=device)
-    position = begin.unsqueeze(1) + slot.unsqueeze(0)  # (P, K) position within the sample
-    valid = position < n.unsqueeze(1)
-    keep = valid & (position >= (local * k).unsqueeze(1))
-    index = starts[sample].unsqueeze(1) + torch.minimum(position, (n - 1).unsqueeze(1))
-    return index, keep, valid
+    """Level ``level`` of a batch whose sizes :func:`measure_levels` read (measured here, one host
+    read, when not given)."""
+    if sizes is None:
+        sizes, level = measure_levels(coords, batch, num_samples, 1), 0
+    depth = sizes.depth(level)
+    orders = torch.stack([torch.argsort(serialization_code(coords, batch, name, depth)) for name in order_names])
+    if shuffle:  # PTv3 shuffles which order each block uses, per level, in training (drawn on the device)
+        orders = orders[torch.randperm(len(order_names), device=coords.device)]
+    return PointLevel(coords, batch, num_samples, orders, neighbour_table(coords, batch, cpe_kernel),
+                      sizes.counts[level], sizes.device_counts[level])
 
 
 class PointBatchNorm(nn.BatchNorm1d):
@@ -302,17 +389,15 @@ class SerializedAttention(nn.Module):
     def forward(self, feat: torch.Tensor, level: PointLevel) -> torch.Tensor:
         n, c = feat.shape
         order = level.orders[self.order_index % level.orders.shape[0]]
-        counts = level.counts
-        # Small clouds: shrink the patch to the largest sample rather than pad every patch.
-        k = max(min(self.patch_size, int(counts.max())), 1)
-        index, keep, valid = patch_partition(counts, k)
-        points = order[index]  # (P, K) point indices
+        part = level.partition(self.patch_size)
+        points = order[part.index]  # (P, K) point indices
+        k = points.shape[1]
         qkv = self.qkv(feat)[points].view(points.shape[0], k, 3, self.heads, c // self.heads)
         q, key, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # each (P, heads, K, head_dim)
-        attended = F.scaled_dot_product_attention(q, key, v, attn_mask=valid[:, None, None, :])
-        attended = attended.transpose(1, 2).reshape(points.shape[0], k, c)
-        out = attended.new_empty((n, c))
-        out[points[keep]] = attended[keep]
+        attended = F.scaled_dot_product_attention(q, key, v, attn_mask=part.valid[:, None, None, :])
+        attended = attended.transpose(1, 2).reshape(-1, c)  # (P * K, C)
+        # every point keeps the output of exactly one slot: a gather and a permutation, no mask
+        out = attended.new_empty((n, c)).index_copy(0, order, attended[part.kept])
         return self.proj(out)
 
 
@@ -351,13 +436,15 @@ class LinearBnAct(nn.Sequential):
         super().__init__(nn.Linear(in_channels, out_channels), PointBatchNorm(out_channels), nn.GELU())
 
 
-def pool_clusters(coords: torch.Tensor, batch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def pool_clusters(
+    coords: torch.Tensor, batch: torch.Tensor, num_clusters: int | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Stride-2 clusters: voxels whose coordinates agree after >> 1. Returns (cluster (N,),
-    coarse coords (M, 3), coarse batch (M,)), clusters numbered in key order."""
+    coarse coords (M, 3), coarse batch (M,)), clusters numbered in key order. ``num_clusters``
+    (M, from :func:`measure_levels`) spares the host read of the cluster count."""
     coarse = coords >> 1
-    extent = int(coarse.max()) + 1
-    _, cluster = torch.unique(voxel_keys(batch, coarse, extent), return_inverse=True)
-    m = int(cluster.max()) + 1
+    cluster = unique_inverse(voxel_keys(batch, coarse))
+    m = int(cluster.max()) + 1 if num_clusters is None else num_clusters
     return cluster, coarse.new_zeros((m, 3)).index_copy_(0, cluster, coarse), batch.new_zeros(m).index_copy_(0, cluster, batch)
 
 
@@ -374,8 +461,8 @@ class SerializedPooling(nn.Module):
         self.norm = PointBatchNorm(out_channels)
         self.act = nn.GELU()
 
-    def forward(self, feat: torch.Tensor, coords: torch.Tensor, batch: torch.Tensor):
-        cluster, coarse_coords, coarse_batch = pool_clusters(coords, batch)
+    def forward(self, feat: torch.Tensor, coords: torch.Tensor, batch: torch.Tensor, num_clusters: int | None = None):
+        cluster, coarse_coords, coarse_batch = pool_clusters(coords, batch, num_clusters)
         pooled = max_pool_features(self.proj(feat), cluster, coarse_coords.shape[0])
         return self.act(self.norm(pooled)), coarse_coords, coarse_batch, cluster
 
@@ -429,21 +516,30 @@ class PointTransformerV3(nn.Module):
                 for i in range(cfg.dec_depths[s])
             ))
 
-    def forward(self, feat: torch.Tensor, coords: torch.Tensor, batch: torch.Tensor, num_samples: int) -> torch.Tensor:
+    def forward(
+        self, feat: torch.Tensor, coords: torch.Tensor, batch: torch.Tensor, num_samples: int, sizes: LevelSizes | None = None
+    ) -> torch.Tensor:
+        """``sizes``: the batch's level sizes (``grid_sample_points(..., levels=stages)``);
+        measured here when not given. Either way one host read per batch."""
         cfg = self.cfg
         if feat.shape[0] == 0:  # zeros with a (zero) gradient path to every parameter: see zeros_through
             return zeros_through(self, feat, (0, cfg.out_channels))
+        stages = len(cfg.enc_depths)
+        if sizes is None:
+            sizes = measure_levels(coords, batch, num_samples, stages)
+        if len(sizes.counts) < stages:
+            raise ValueError(f"level sizes of {len(sizes.counts)} levels for a PTv3 of {stages} stages")
         shuffle = cfg.shuffle_orders and self.training
-        level = build_level(coords, batch, num_samples, cfg.orders, shuffle, cfg.cpe_kernel)
+        level = build_level(coords, batch, num_samples, cfg.orders, shuffle, cfg.cpe_kernel, sizes, 0)
         stem_table = neighbour_table(coords, batch, cfg.stem_kernel) if cfg.stem_kernel != cfg.cpe_kernel else level.cpe_table
         x = self.stem_act(self.stem_norm(self.stem_conv(feat, stem_table)))
         skips: list[tuple[torch.Tensor, PointLevel]] = []
         clusters: list[torch.Tensor] = []
         for s, blocks in enumerate(self.enc):
             if s > 0:
-                x, coords, batch, cluster = self.pools[s - 1](x, level.coords, level.batch)
+                x, coords, batch, cluster = self.pools[s - 1](x, level.coords, level.batch, sizes.total(s))
                 clusters.append(cluster)
-                level = build_level(coords, batch, num_samples, cfg.orders, shuffle, cfg.cpe_kernel)
+                level = build_level(coords, batch, num_samples, cfg.orders, shuffle, cfg.cpe_kernel, sizes, s)
             for block in blocks:
                 x = block(x, level)
             skips.append((x, level))

@@ -24,14 +24,19 @@ from .ptv3 import PointTransformerV3, grid_sample_points, offsets_to_batch, zero
 def scatter_to_bev(
     point_feat: torch.Tensor, xy: torch.Tensor, batch: torch.Tensor, num_samples: int, grid: BevGrid
 ) -> torch.Tensor:
-    """Sum (N, C) point features into (B, C, size, size) by the cell that contains each point."""
+    """Sum (N, C) point features into (B, C, size, size) by the cell that contains each point.
+
+    The cell indices come from float64 metric coordinates (``bev_cell_index``) and the sums are
+    taken in float32 whatever the autocast dtype (returned in the features' dtype). Points outside
+    the grid land in one extra row that is dropped: no boolean mask, whose size the host would
+    have to read."""
     s = grid.size
     i, j, inside = bev_cell_index(grid, xy)
-    flat = (batch * s + i) * s + j
-    # The buffer takes the features' dtype, so this is correct under autocast too.
-    bev = point_feat.new_zeros((num_samples * s * s, point_feat.shape[1]))
-    bev = bev.index_add(0, flat[inside], point_feat[inside])
-    return bev.view(num_samples, s, s, -1).permute(0, 3, 1, 2).contiguous()
+    outside_row = num_samples * s * s
+    flat = torch.where(inside, (batch * s + i) * s + j, torch.full_like(i, outside_row))
+    bev = torch.zeros((outside_row + 1, point_feat.shape[1]), dtype=torch.float32, device=point_feat.device)
+    bev = bev.index_add(0, flat, point_feat.float())[:outside_row]
+    return bev.view(num_samples, s, s, -1).permute(0, 3, 1, 2).contiguous().to(point_feat.dtype)
 
 
 class PyramidAggregation(nn.Module):
@@ -81,17 +86,19 @@ class RadarBranch(nn.Module):
 
     def point_bev(self, points: torch.Tensor, features: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
         """The scattered (B, C_ptv3, S, S) map before the pyramid."""
-        num_samples = offsets.shape[0]
-        batch = offsets_to_batch(offsets.long())
-        if points.shape[0] != batch.shape[0]:
-            raise ValueError(f"radar_offsets end at {batch.shape[0]} but there are {points.shape[0]} radar points")
+        num_samples, n = offsets.shape[0], points.shape[0]
+        if num_samples:  # checked on the device: raising here would need a host read
+            torch._assert_async(offsets[-1] == n, f"radar_offsets must end at the number of radar points ({n})")
+        batch = offsets_to_batch(offsets.long(), n)
         c = self.ptv3_cfg.out_channels
         if points.shape[0] == 0:  # an empty map, still reaching PTv3's parameters (zero gradients: DDP needs them)
             s = self.grid.size
             return zeros_through(self.ptv3, features, (num_samples, c, s, s))
         origin = (self.grid.x0, self.grid.y0, self.ptv3_cfg.z_min)
-        voxels = grid_sample_points(points[:, :3], features, batch, self.ptv3_cfg.grid_size, origin)
-        voxel_feat = self.ptv3(voxels.feat, voxels.coords, voxels.batch, num_samples)
+        # the batch's one host read: voxels per sample at every PTv3 level
+        voxels = grid_sample_points(points[:, :3], features, batch, self.ptv3_cfg.grid_size, origin, num_samples,
+                                    levels=len(self.ptv3_cfg.enc_depths))
+        voxel_feat = self.ptv3(voxels.feat, voxels.coords, voxels.batch, num_samples, voxels.sizes)
         return scatter_to_bev(voxel_feat[voxels.point_to_voxel], points[:, :2], batch, num_samples, self.grid)
 
     def forward(self, points: torch.Tensor, features: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
