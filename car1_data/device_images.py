@@ -24,8 +24,9 @@ from car1_data.conventions import IMAGENET_MEAN, IMAGENET_STD
 
 def imagenet_normalise(images: torch.Tensor) -> torch.Tensor:
     """RGB values in 0..255 (any dtype, channels at dim -3) -> float32 ImageNet-normalised."""
-    mean = torch.tensor(IMAGENET_MEAN, device=images.device).view(3, 1, 1) * 255.0
-    scale = 1.0 / (torch.tensor(IMAGENET_STD, device=images.device).view(3, 1, 1) * 255.0)
+    # constants filled on the device: a tensor of host values would be a synchronising copy per batch
+    mean = torch.stack([torch.full((), m, device=images.device) for m in IMAGENET_MEAN]).view(3, 1, 1) * 255.0
+    scale = 1.0 / (torch.stack([torch.full((), s, device=images.device) for s in IMAGENET_STD]).view(3, 1, 1) * 255.0)
     return (images.float() - mean) * scale
 
 
@@ -36,7 +37,8 @@ def warp_stored_images(stored: torch.Tensor, image_transform: torch.Tensor, fina
     b, n, hs, ws, _ = stored.shape
     width, height = final_size
     source = stored.flatten(0, 1).permute(0, 3, 1, 2).float()  # (BN, 3, Hs, Ws)
-    inverse = torch.linalg.inv(image_transform.flatten(0, 1).double()).float()  # network pixel -> stored pixel
+    # network pixel -> stored pixel (inv_ex: inv would read its error flag on the host every batch)
+    inverse = torch.linalg.inv_ex(image_transform.flatten(0, 1).double()).inverse.float()
     v, u = torch.meshgrid(torch.arange(height, device=stored.device, dtype=torch.float32),
                           torch.arange(width, device=stored.device, dtype=torch.float32), indexing="ij")
     pixels = torch.stack([u, v, torch.ones_like(u)], -1).view(1, -1, 3)  # (1, H*W, 3)

@@ -81,6 +81,32 @@ class CaR1(nn.Module):
         self.decoder = AttentionUNet(cfg.fusion.channels, cfg.unet)
         self.head = SegmentationHead(cfg.unet.channels[0], cfg.head.channels, cfg.head.prior_probability)
 
+    def dense_bev_modules(self) -> list[nn.Module]:
+        """The dense 2-D convolution blocks on the 256 / 200 grids: the lifted volume's conv, the
+        radar pyramid, fusion, U-Net and heads. channels_last and ``--compile`` apply to these
+        (the image backbone and PTv3 are left as they are)."""
+        modules: list[nn.Module] = []
+        if self.camera is not None:
+            modules.append(self.camera.view.bev_conv)
+        if self.radar is not None:
+            modules.append(self.radar.pyramid)
+        return modules + [self.fusion, self.decoder, self.head, self.aux_head]
+
+    def bev_channels_last(self) -> "CaR1":
+        """Dense BEV weights in channels_last (NHWC) memory format, which cuDNN's tensor-core
+        convolutions want; their outputs then stay channels_last. Same values, same state dict
+        keys; on CPU equal outputs within float rounding (tested)."""
+        for module in self.dense_bev_modules():
+            module.to(memory_format=torch.channels_last)
+        return self
+
+    def compile_bev(self, **options: Any) -> "CaR1":
+        """``torch.compile`` each dense BEV block in place (``nn.Module.compile``: the state dict
+        keeps its keys, so checkpoints do not change). ``options`` go to torch.compile."""
+        for module in self.dense_bev_modules():
+            module.compile(**options)
+        return self
+
     # The three stages are separate methods so benchmarks and tools can run them apart.
     def encode_camera(self, batch: dict[str, Any]) -> torch.Tensor:
         return self.camera(batch["images"], batch["intrinsics"], batch["image_transform"], batch["cam_to_ego"])

@@ -6,6 +6,11 @@ own position on every level, per head, and sums the bilinearly sampled values wi
 weights. Locations are normalised to [0, 1] per level with 0 and 1 at the outer edges of the border
 pixels (the ``align_corners=False`` convention), so a pixel centre (i + 0.5) / W means the same
 place on every level.
+
+Precision: the sampling offsets, the locations, the attention weights, the bilinear sampling and
+its accumulation over levels and points run in float32 with autocast off (as the CUDA kernels of
+Deformable-DETR accumulate in float32); a bf16 location would be off by up to half a pixel on a
+100-pixel level. Only the value / output projections follow autocast.
 """
 from __future__ import annotations
 
@@ -16,6 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .config import DeformableConfig
+from .layers import at_least_float32, float32_region
 
 
 def ms_deform_attn_sample(
@@ -85,15 +91,19 @@ class MSDeformAttention(nn.Module):
         h, lv, p = self.heads, self.levels, self.points
         v = self.value_proj(value)
         per_level = torch.split(v, [hh * ww for hh, ww in shapes], dim=1)
-        values = [
-            x.view(n, hh, ww, h, c // h).permute(0, 3, 4, 1, 2) for x, (hh, ww) in zip(per_level, shapes)
-        ]
-        offsets = self.sampling_offsets(query).view(n, q, h, lv, p, 2)
-        # Offsets are in pixels of each level: divide by that level's (W, H).
-        normaliser = torch.tensor([[ww, hh] for hh, ww in shapes], dtype=offsets.dtype, device=offsets.device)
-        locations = reference.view(n, q, 1, 1, 1, 2) + offsets / normaliser.view(1, 1, 1, lv, 1, 2)
-        weights = self.attention_weights(query).view(n, q, h, lv * p).softmax(-1).view(n, q, h, lv, p)
-        return self.output_proj(ms_deform_attn_sample(values, locations, weights))
+        with float32_region(query.device):
+            values = [
+                at_least_float32(x).view(n, hh, ww, h, c // h).permute(0, 3, 4, 1, 2) for x, (hh, ww) in zip(per_level, shapes)
+            ]
+            query = at_least_float32(query)
+            offsets = self.sampling_offsets(query).view(n, q, h, lv, p, 2)
+            # Offsets are in pixels of each level: divide by that level's (W, H), made on the
+            # device (a tensor of host values would be a host-to-device copy every forward).
+            normaliser = torch.stack([torch.stack([offsets.new_full((), ww), offsets.new_full((), hh)]) for hh, ww in shapes])
+            locations = reference.to(offsets.dtype).view(n, q, 1, 1, 1, 2) + offsets / normaliser.view(1, 1, 1, lv, 1, 2)
+            weights = self.attention_weights(query).view(n, q, h, lv * p).softmax(-1).view(n, q, h, lv, p)
+            sampled = ms_deform_attn_sample(values, locations, weights)
+        return self.output_proj(sampled.to(v.dtype))
 
 
 def sine_position_embedding(height: int, width: int, channels: int, device: torch.device) -> torch.Tensor:

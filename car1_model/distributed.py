@@ -24,7 +24,9 @@ def init_distributed(device_type: str, timeout_minutes: float) -> tuple[int, int
 def agree_any(flags: list[torch.Tensor | bool], device: torch.device, distributed: bool) -> list[bool]:
     """For each flag: true on any rank. One all-reduce and one host sync for all of them, so
     every rank takes the same decision (skip a step, save a checkpoint) at the same step."""
-    local = torch.stack([torch.as_tensor(f, dtype=torch.float32, device=device).reshape(()) for f in flags])
+    # host flags filled on the device (torch.as_tensor would be one more synchronising copy)
+    local = torch.stack([f.to(device, torch.float32).reshape(()) if torch.is_tensor(f) else
+                         torch.full((), float(f), device=device) for f in flags])
     if distributed:
         dist.all_reduce(local, op=dist.ReduceOp.MAX)
     return [bool(v) for v in local.tolist()]

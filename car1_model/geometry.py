@@ -62,7 +62,9 @@ def ego_to_pixel_matrices(
 
     cam_to_ego may carry the BEV augmentation's scale, so it is inverted in general (not as a
     rigid transform). Built in float64 because bf16/fp16 would shift pixels by whole units.
+    ``inv_ex``: ``inv`` would read its error flag on the host, a synchronisation every step (a
+    camera pose is never singular).
     """
-    ego_to_cam = torch.linalg.inv(cam_to_ego.double())
+    ego_to_cam = torch.linalg.inv_ex(cam_to_ego.double()).inverse
     pixel = image_transform.double() @ intrinsics.double()
     return ego_to_cam.float(), pixel.float()

@@ -17,7 +17,7 @@ from torch import nn
 from car1_data.conventions import GRID_200, GRID_256, BevGrid
 
 from .geometry import resample_grid
-from .layers import ConvBnAct
+from .layers import ConvBnAct, at_least_float32, float32_region
 
 
 class LogitHead(nn.Sequential):
@@ -32,15 +32,21 @@ class LogitHead(nn.Sequential):
 
 
 class GridResample(nn.Module):
-    """Bilinear resampling of a map on ``source`` to the cell centres of ``target``."""
+    """Bilinear resampling of a map on ``source`` to the cell centres of ``target``, in float32
+    whatever the autocast dtype (a bf16 grid would move the samples by up to 0.05 m); the
+    result comes back in the input's dtype, so a float32 input gives exactly the float32
+    resampling under autocast too."""
 
     def __init__(self, source: BevGrid = GRID_256, target: BevGrid = GRID_200) -> None:
         super().__init__()
         self.register_buffer("grid", resample_grid(source, target), persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        grid = self.grid.to(x.dtype).expand(x.shape[0], -1, -1, -1)
-        return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+        with float32_region(x.device):
+            x32 = at_least_float32(x)
+            grid = self.grid.to(x32.dtype).expand(x.shape[0], -1, -1, -1)
+            out = F.grid_sample(x32, grid, mode="bilinear", padding_mode="border", align_corners=False)
+        return out.to(x.dtype)
 
 
 class SegmentationHead(nn.Module):

@@ -1,8 +1,26 @@
 """Small building blocks shared by the BEV blocks (radar pyramid, fusion, U-Net, heads)."""
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from torch import nn
+
+
+def float32_region(device: torch.device) -> contextlib.AbstractContextManager:
+    """Autocast off, for the code that computes or applies sampling coordinates: in bf16 a pixel
+    coordinate of 799.6 rounds to 800 and a 256-grid normalised coordinate moves by up to 0.05 m,
+    and this torch build's CPU bf16 ``grid_sample`` at width 256 returns NaN / 1e38. Inputs
+    inside the region are cast to float32 explicitly. The meta device (shape-only runs) has no
+    autocast."""
+    if device.type == "meta":
+        return contextlib.nullcontext()
+    return torch.autocast(device_type=device.type, enabled=False)
+
+
+def at_least_float32(x: torch.Tensor) -> torch.Tensor:
+    """``x`` in float32, or as it is when it is float64 already (double-precision tests)."""
+    return x if x.dtype == torch.float64 else x.float()
 
 
 class ConvBnAct(nn.Sequential):

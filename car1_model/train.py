@@ -71,6 +71,7 @@ class TrainConfig:
     image_warp: str = "auto"  # where images are warped: auto (device on CUDA, else cpu) | cpu | device
     loader: str = "process"  # loader workers: process (DataLoader worker processes) | thread (ThreadLoader)
     amp: str = "auto"  # auto (bf16 on CUDA) | bf16 | off
+    compile: bool = False  # torch.compile the dense BEV blocks (not part of the run identity: same results)
     device: str = "auto"
     progress: bool = True
 
@@ -336,6 +337,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         scheduler.load_state_dict(checkpoint["scheduler"])
         step, epoch, best_iou = checkpoint["step"], checkpoint["epoch"], checkpoint["best_iou"]
         skipped, bad_in_a_row = checkpoint["skipped_steps"], checkpoint["bad_steps_in_a_row"]
+    if device_type == "cuda":
+        torch.backends.cudnn.benchmark = True  # fixed input sizes: let cuDNN pick its fastest convolutions once
+        model.bev_channels_last()  # NHWC for the tensor cores (CPU: NCHW, oneDNN's own choice)
+    if cfg.compile:
+        model.compile_bev()
     net = DistributedDataParallel(model, device_ids=[local_rank] if device_type == "cuda" else None) if distributed else model
     if master:
         print(f"car1 train: {cfg.preset}/{cfg.mode}, {count_parameters(model) / 1e6:.2f} M parameters, image weights "

@@ -12,8 +12,6 @@ u in [-0.5, W - 0.5); with ``align_corners=False`` this is grid_sample's [-1, 1)
 """
 from __future__ import annotations
 
-import contextlib
-
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -22,15 +20,7 @@ from car1_data.conventions import GRID_256, BevGrid
 
 from .config import ViewTransformConfig
 from .geometry import ego_to_pixel_matrices, voxel_centres
-from .layers import ConvBnAct
-
-
-def float32_region(device: torch.device) -> contextlib.AbstractContextManager:
-    """Autocast off (projection in float32: bf16 would round 799.6 px to 800); the meta device
-    (shape-only runs) has no autocast."""
-    if device.type == "meta":
-        return contextlib.nullcontext()
-    return torch.autocast(device_type=device.type, enabled=False)
+from .layers import ConvBnAct, float32_region
 
 
 def lift_to_voxels(
@@ -94,8 +84,10 @@ class ViewTransform(nn.Module):
         cam_to_ego: torch.Tensor,
         image_size: tuple[int, int],
     ) -> torch.Tensor:
-        """(B, N_cam, C, Hf, Wf) -> (B, C * z_bins, size, size), channel index = c * z_bins + z."""
-        ego_to_cam, pixel_from_cam = ego_to_pixel_matrices(intrinsics, image_transform, cam_to_ego)
+        """(B, N_cam, C, Hf, Wf) -> (B, C * z_bins, size, size), channel index = c * z_bins + z.
+        Lifted in float32 (autocast off), returned in the features' dtype."""
+        with float32_region(features.device):
+            ego_to_cam, pixel_from_cam = ego_to_pixel_matrices(intrinsics, image_transform, cam_to_ego)
         volume = lift_to_voxels(features, self.voxels, ego_to_cam, pixel_from_cam, image_size, self.cfg.depth_range)
         b, c = volume.shape[:2]
         s = self.grid.size

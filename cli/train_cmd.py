@@ -43,6 +43,7 @@ def train_command(
     loader: str = typer.Option("process", "--loader", help="Loader workers: process (DataLoader worker processes) or thread (threads of the training process: no inter-process copies, faster on few cores)."),
     image_warp: str = typer.Option("auto", "--image-warp", help="Where images are resized/cropped/rotated: auto (the GPU on CUDA, else the loader), cpu or device."),
     amp: str = typer.Option("auto", "--amp", help="auto (bf16 on CUDA), bf16 or off."),
+    compile_bev: bool = typer.Option(False, "--compile/--no-compile", help="torch.compile the dense BEV blocks (radar pyramid, fusion, U-Net, heads): faster steps on a GPU after a compile of minutes; off by default."),
     device: str = typer.Option("auto", "--device", help="auto, cuda or cpu."),
     collective_timeout: float = typer.Option(15.0, "--collective-timeout", help="Minutes a rank waits in a collective for a peer before failing."),
     nproc_per_node: int = typer.Option(1, "--nproc-per-node", help="Processes (GPUs) on this node: >1 launches torchrun itself."),
@@ -74,7 +75,7 @@ def train_command(
         batch_size=batch_size, effective_batch=effective_batch, lr=lr, weight_decay=weight_decay,
         warmup_epochs=warmup_epochs, grad_clip=grad_clip, workers=workers, seed=seed, train_split=train_split,
         val_split=val_split, radar_filter=radar_filter, resume=resume, max_steps=max_steps, limit_train=limit_train,
-        limit_val=limit_val, input_scale=input_scale, image_warp=image_warp, loader=loader, amp=amp, device=device,
+        limit_val=limit_val, input_scale=input_scale, image_warp=image_warp, loader=loader, amp=amp, compile=compile_bev, device=device,
         checkpoint_every=checkpoint_every, max_bad_steps=max_bad_steps, collective_timeout=collective_timeout)
     try:
         result = train(config)
