@@ -140,12 +140,8 @@ def optimiser_steps_exempt(optimizer: torch.optim.Optimizer) -> Callable[[torch.
     return lambda t: any(t is state.get("step") for state in optimizer.state.values())
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+# one torch thread per test: the two cores are shared, and oversubscription makes CPU tests far slower
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def train_step(model: torch.nn.Module, loss_of: Callable, micro_batches: list[dict], counter: HostSyncCounter) -> dict:

@@ -28,12 +28,8 @@ REL_TOL = 0.02
 GRID_256_HALF_EXTENT_M = 51.2  # normalised coordinate 1 = 51.2 m on the 256 grid (0.4 m x 128)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+# one torch thread per test: the two cores are shared, and oversubscription makes CPU tests far slower
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def bf16():
