@@ -9,8 +9,8 @@ place on every level.
 
 Precision: the sampling offsets, the locations, the attention weights, the bilinear sampling and
 its accumulation over levels and points run in float32 with autocast off (as the CUDA kernels of
-Deformable-DETR accumulate in float32); a bf16 location would be off by up to half a pixel on a
-100-pixel level. Only the value / output projections follow autocast.
+Deformable-DETR accumulate in float32); a bf16 location (spacing 1/256 near 1) would be off by up
+to a fifth of a pixel on a 100-pixel level. Only the value / output projections follow autocast.
 """
 from __future__ import annotations
 

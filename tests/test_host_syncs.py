@@ -15,6 +15,9 @@ The bound, per optimiser step (see docs/model.md):
   per sample at once (the data-dependent sizes of the batch), reused by all blocks.
 AdamW's step counters are host tensors on CUDA as well (``capturable=False``): reading them
 is no device synchronisation, so the counter is told to leave them out.
+
+What a CPU count cannot see: a ``.to("cpu")`` (on CPU the same call as ``.to(x.device)``) and
+waits inside C++ ops; on a GPU, ``torch.cuda.set_sync_debug_mode("warn")`` reports those.
 """
 from __future__ import annotations
 
