@@ -18,6 +18,7 @@ from car1_model.ptv3 import (
     grid_sample_points,
     hilbert_encode,
     max_pool_features,
+    measure_levels,
     neighbour_table,
     offsets_to_batch,
     pool_clusters,
@@ -179,6 +180,23 @@ def test_grid_sampling_averages_points_per_voxel():
         assert voxel.unique().numel() == 1
         torch.testing.assert_close(vox.feat[voxel[0]], feat[members].mean(0), rtol=1e-5, atol=1e-6)
         assert int(vox.batch[voxel[0]]) == int(batch[members[0]])
+
+
+def test_level_sizes_match_a_set_of_cells_per_level_and_refuse_a_too_wide_cloud():
+    """measure_levels (the batch's one host read) against Python sets of (sample, coords >> s)."""
+    coords, batch = random_voxels([70, 0, 45], 20, seed=10)
+    coords = torch.cat([coords, coords[:9]])  # duplicates (points of one voxel) count once
+    batch = torch.cat([batch, batch[:9]])
+    sizes = measure_levels(coords, batch, 3, 5)
+    for s in range(5):
+        cells = {(int(b), *(c >> s).tolist()) for b, c in zip(batch, coords)}
+        expected = tuple(sum(1 for cell in cells if cell[0] == b) for b in range(3))
+        assert sizes.counts[s] == expected and sizes.device_counts[s].tolist() == list(expected)
+    assert sizes.max_coord == int(coords.max()) and sizes.depth(0) == int(coords.max()).bit_length()
+    far = coords.clone()
+    far[0, 0] = 1 << 16
+    with pytest.raises(ValueError, match="voxels along an axis"):
+        measure_levels(far, batch, 3, 1)
 
 
 # --------------------------------------------------------------------------- the whole PTv3
