@@ -2,11 +2,16 @@
 
 IoU = sum of intersections / sum of unions over the whole split at threshold 0.5, batch
 size 1, visibility-1 vehicle cells ignored (SimpleBEV / BEVCar); also every vehicle
-("vehicle_all"), distance bands, day / night / rain, and sensor dropout (``drop``).
+("vehicle_all"), distance bands, day / night / rain, sensor dropout (``drop``), the headline
+IoU at thresholds 0.40 / 0.45 / 0.50 (GaussianCaR reports the best of them), and with
+``timing`` the forward time per sample as the field reports FPS.
 """
 from __future__ import annotations
 
 import json
+import platform
+import statistics
+import time
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +24,7 @@ from car1_data.errors import Car1InputError
 from car1_data.store import decode_token, open_store
 
 from .car1 import CaR1, load_checkpoint
-from .metrics import VehicleIoU, condition_of
+from .metrics import ThresholdIoU, VehicleIoU, condition_of
 from .train import build_loader, check_store_grids, to_device
 
 DROPS = ("camera", "radar")
@@ -67,7 +72,12 @@ def modality_for_drop(model: CaR1, drop: str | None) -> str | None:
 def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = None, workers: int = 2,
              limit: int | None = None, device: str = "auto", expect_preset: str | None = None,
              gallery: str | Path | None = None, gallery_count: int = 6, progress: bool = True,
-             radar_filter: str | None = None) -> dict[str, Any]:
+             radar_filter: str | None = None, timing: bool = False, timing_samples: int = 50,
+             timing_warmup: int = 10) -> dict[str, Any]:
+    """IoU of ``checkpoint`` over ``store_path`` (see the module doc); ``timing``: also
+    :func:`time_forward` on the store's first samples."""
+    if timing and (timing_samples < 1 or timing_warmup < 0):
+        raise Car1InputError(f"--timing-samples {timing_samples} / --timing-warmup {timing_warmup}: at least 1 / 0")
     store_path = Path(store_path)
     check_store_grids(store_path)
     model, data = load_checkpoint_checked(checkpoint, expect_preset)
@@ -82,6 +92,8 @@ def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = 
     final_size = loader.dataset.image_aug.final_size
     conditions = sample_conditions(store_path)
     metric = VehicleIoU()
+    by_threshold = ThresholdIoU()
+    timing_batches: list[dict[str, Any]] = []
     shown: list[dict[str, np.ndarray]] = []
     total = len(loader)
     keep_every = max(1, total // max(1, gallery_count))
@@ -93,6 +105,9 @@ def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = 
                 out = model(batch, modality=modality)
             metric.update(out["logits_200"], batch["target_200"], batch["valid_200"],
                           [conditions[t] for t in batch["token"]])
+            by_threshold.update(out["logits_200"], batch["target_200"], batch["valid_200"])
+            if timing and len(timing_batches) < min(timing_samples, TIMING_BATCHES_KEPT):
+                timing_batches.append(batch)
             if gallery and k % keep_every == 0 and len(shown) < gallery_count:
                 shown.append({"prob": torch.sigmoid(out["logits_200"][0, 0].float()).cpu().numpy(),
                               "target": batch["target_200"][0, 0].cpu().numpy(),
@@ -106,12 +121,54 @@ def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = 
         "mode": model.cfg.mode,
         "threshold": metric.threshold,
         "iou": metric.results(),
+        "iou_at_threshold": by_threshold.results(),
         "counts": {k: {"intersection": i, "union": u} for k, (i, u) in metric.counts().items()},
     }
+    if timing:
+        results["timing"] = time_forward(model, timing_batches, dev, amp, modality, timing_samples, timing_warmup)
     if gallery and shown:
         write_gallery(shown, Path(gallery), title=f"{results['preset']}/{results['mode']}" + (f", {drop} dropped" if drop else ""))
         results["gallery"] = str(gallery)
     return results
+
+
+TIMING_BATCHES_KEPT = 8  # device-resident samples the timing loop cycles through
+
+
+def device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    try:  # the CPU model, as /proc/cpuinfo names it
+        model = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        model = platform.processor() or platform.machine()
+    return f"{model} (CPU, {torch.get_num_threads()} threads)"
+
+
+def time_forward(model: CaR1, batches: list[dict[str, Any]], device: torch.device, amp_dtype, modality: str | None,
+                 samples: int, warmup: int) -> dict[str, Any]:
+    """Milliseconds per sample as the field reports FPS: the forward alone (inputs already on
+    the device, images warped), batch 1, no gradients, after ``warmup`` forwards, each timed
+    between device synchronisations; ``samples`` forwards cycling through ``batches``."""
+    if not batches:
+        raise Car1InputError("--timing: the store has no samples to time")
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    times = []
+    with torch.no_grad():
+        for k in range(warmup + samples):
+            batch = batches[k % len(batches)]
+            sync()
+            start = time.perf_counter()
+            with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
+                model(batch, modality=modality)
+            sync()
+            if k >= warmup:
+                times.append(1000.0 * (time.perf_counter() - start))
+    mean = statistics.fmean(times)
+    h, w = batches[0]["images"].shape[-2:] if "images" in batches[0] else (None, None)
+    return {"device": device_name(device), "ms_per_sample": mean, "ms_per_sample_median": statistics.median(times),
+            "fps": 1000.0 / mean, "samples": samples, "warmup": warmup, "batch_size": 1,
+            "amp": "bf16" if amp_dtype is torch.bfloat16 else "off", "image_size": [h, w], "torch": torch.__version__}
 
 
 def write_gallery(items: list[dict[str, Any]], path: Path, title: str) -> None:
@@ -158,6 +215,15 @@ def format_table(results: dict[str, Any]) -> str:
     header = f"IoU on {results['samples']} samples of {results['store']}" + (f" ({results['drop']} dropped)" if results["drop"] else "")
     lines = [header, "-" * len(header)]
     lines += [f"{name:<{width}}  {value:6.2f}" if value == value else f"{name:<{width}}     n/a" for name, value in rows]
+    at = results.get("iou_at_threshold", {})
+    if at:
+        lines.append("vehicle at threshold " + " / ".join(at) + ":  " + " / ".join(
+            f"{v:.2f}" if v == v else "n/a" for v in at.values()) + f"  (headline: {results['threshold']:.2f})")
+    timing = results.get("timing")
+    if timing:
+        lines.append(f"forward: {timing['ms_per_sample']:.1f} ms/sample ({timing['fps']:.2f} FPS), median "
+                     f"{timing['ms_per_sample_median']:.1f} ms; batch 1, {timing['amp']}, {timing['samples']} samples after "
+                     f"{timing['warmup']} warm-up, on {timing['device']}")
     return "\n".join(lines)
 
 

@@ -21,6 +21,8 @@ from car1_data.conventions import GRID_200
 DISTANCE_BANDS: tuple[tuple[float, float], ...] = ((0.0, 20.0), (20.0, 35.0), (35.0, 50.0))
 CONDITIONS: tuple[str, ...] = ("day", "night", "rain")
 THRESHOLD = 0.5
+# GaussianCaR reports the best of these thresholds; car1's headline stays 0.5, the others are shown
+IOU_THRESHOLDS: tuple[float, ...] = (0.40, 0.45, 0.50)
 
 
 def band_name(lo: float, hi: float) -> str:
@@ -117,6 +119,27 @@ class VehicleIoU:
     def results(self) -> dict[str, float]:
         """Name -> IoU in percent (nan where the union is empty)."""
         return {name: 100.0 * c.iou for name, c in sorted(self.counters.items())}
+
+
+@dataclass
+class ThresholdIoU:
+    """The headline vehicle IoU (visibility >= 2, visibility-1 cells ignored) at several
+    probability thresholds, each summed over the split: name ``"0.40"`` -> IoU in percent."""
+
+    thresholds: tuple[float, ...] = IOU_THRESHOLDS
+    counters: dict[float, IoUCounter] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.counters = {t: IoUCounter() for t in self.thresholds}
+
+    def update(self, logits_200: torch.Tensor, target_200: torch.Tensor, valid_200: torch.Tensor) -> None:
+        prob = torch.sigmoid(logits_200.float())  # the rule VehicleIoU applies at its threshold
+        target, valid = target_200 > 0.5, valid_200 > 0.5
+        for t, counter in self.counters.items():
+            counter.add(prob > t, target, valid)
+
+    def results(self) -> dict[str, float]:
+        return {f"{t:.2f}": 100.0 * c.iou for t, c in self.counters.items()}
 
 
 def trivial_iou(target_200: np.ndarray, valid_200: np.ndarray, prediction: np.ndarray) -> float:

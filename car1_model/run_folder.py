@@ -28,7 +28,7 @@ from car1_data.store import read_car1_attrs
 # the number of processes and the per-process batch, as long as the effective batch is the same.
 RUN_SETTINGS: tuple[str, ...] = (
     "preset", "mode", "image_weights", "train_split", "limit_train", "radar_filter", "input_scale", "seed",
-    "epochs", "effective_batch", "lr", "weight_decay", "warmup_epochs", "grad_clip", "amp",
+    "epochs", "effective_batch", "lr", "weight_decay", "warmup_epochs", "grad_clip", "amp", "sync_bn",
 )
 CHECKPOINT_FORMAT = 2  # 2: sample position, run identity, metrics row count, skipped-step counters
 

@@ -39,6 +39,7 @@ from .losses import car1_loss
 from .metrics import VehicleIoU
 from .run_folder import (CHECKPOINT_FORMAT, MetricsLog, check_finite_state, checkpoint_to_resume, run_identity,
                          save_atomically)
+from .sync_batchnorm import SYNC_BN_SCOPES, convert_sync_batchnorm
 
 
 @dataclass
@@ -71,6 +72,7 @@ class TrainConfig:
     image_warp: str = "auto"  # where images are warped: auto (device on CUDA, else cpu) | cpu | device
     loader: str = "process"  # loader workers: process (DataLoader worker processes) | thread (ThreadLoader)
     amp: str = "auto"  # auto (bf16 on CUDA) | bf16 | off
+    sync_bn: str = "bev"  # BatchNorms synchronised across ranks: bev (after the lifting) | all | none
     device: str = "auto"
     progress: bool = True
 
@@ -228,6 +230,8 @@ def check_train_options(cfg: TrainConfig) -> None:
         raise Car1InputError(f"--checkpoint-every {cfg.checkpoint_every}: minutes, 0 (every step) or more")
     if cfg.max_bad_steps < 1:
         raise Car1InputError(f"--max-bad-steps {cfg.max_bad_steps}: must be at least 1")
+    if cfg.sync_bn not in SYNC_BN_SCOPES:
+        raise Car1InputError(f"--sync-bn {cfg.sync_bn}: choose one of {', '.join(SYNC_BN_SCOPES)}")
     if cfg.batch_size < 1 or cfg.effective_batch < 1:
         raise Car1InputError(f"--batch-size {cfg.batch_size} / --effective-batch {cfg.effective_batch}: must be at least 1")
 
@@ -324,8 +328,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     # ---- model, optimiser, schedule
     torch.manual_seed(cfg.seed)  # the initial weights (every rank the same; DDP also broadcasts rank 0's)
     model = CaR1(model_cfg).to(device)
-    if distributed and device_type == "cuda":
-        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+    if distributed:  # the BEV side sees only batch_size samples per rank: statistics over all ranks' (--sync-bn)
+        model = convert_sync_batchnorm(model, cfg.sync_bn)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, total_steps, warmup_steps))
     step, epoch, best_iou, skipped, bad_in_a_row = 0, 0, -1.0, 0, 0

@@ -43,6 +43,7 @@ def train_command(
     loader: str = typer.Option("process", "--loader", help="Loader workers: process (DataLoader worker processes) or thread (threads of the training process: no inter-process copies, faster on few cores)."),
     image_warp: str = typer.Option("auto", "--image-warp", help="Where images are resized/cropped/rotated: auto (the GPU on CUDA, else the loader), cpu or device."),
     amp: str = typer.Option("auto", "--amp", help="auto (bf16 on CUDA), bf16 or off."),
+    sync_bn: str = typer.Option("bev", "--sync-bn", help="BatchNorm statistics over every rank's samples (several processes): bev (the BEV side after the lifting: 2 samples per GPU), all (also the image backbone, 12 images per GPU), none (per rank). PTv3's point norms always stay per rank."),
     device: str = typer.Option("auto", "--device", help="auto, cuda or cpu."),
     collective_timeout: float = typer.Option(15.0, "--collective-timeout", help="Minutes a rank waits in a collective for a peer before failing."),
     nproc_per_node: int = typer.Option(1, "--nproc-per-node", help="Processes (GPUs) on this node: >1 launches torchrun itself."),
@@ -51,14 +52,14 @@ def train_command(
     rdzv_endpoint: str = typer.Option(None, "--rdzv-endpoint", help="HOST:PORT of the c10d rendezvous for several nodes (any node's address)."),
     rdzv_id: str = typer.Option(None, "--rdzv-id", help="Rendezvous id shared by the nodes of one job (default: from --out)."),
 ) -> None:
-    """Train CaR1 (DDP under torchrun; bf16 and SyncBatchNorm on CUDA). A crashed or pre-empted
+    """Train CaR1 (DDP under torchrun; bf16 on CUDA; BEV-side BatchNorm synchronised). A crashed or pre-empted
     run continues from its last checkpoint when the same command runs again."""
     from cli.common import fail
 
     for name, value, allowed in (("--mode", mode, ("fusion", "camera", "radar")), ("--preset", preset, ("full", "tiny")),
                                  ("--amp", amp, ("auto", "bf16", "off")), ("--resume", resume, ("auto", "never", "require")),
                                  ("--image-warp", image_warp, ("auto", "cpu", "device")), ("--loader", loader, ("process", "thread")),
-                                 ("--radar-filter", radar_filter, ("devkit", "none"))):
+                                 ("--radar-filter", radar_filter, ("devkit", "none")), ("--sync-bn", sync_bn, ("bev", "all", "none"))):
         if value not in allowed:
             raise fail(f"{name} {value}: choose one of {', '.join(allowed)}")
     launcher = torchrun_command(sys.argv[1:], nproc_per_node, max_restarts, nnodes, rdzv_endpoint, rdzv_id, out)
@@ -74,7 +75,7 @@ def train_command(
         batch_size=batch_size, effective_batch=effective_batch, lr=lr, weight_decay=weight_decay,
         warmup_epochs=warmup_epochs, grad_clip=grad_clip, workers=workers, seed=seed, train_split=train_split,
         val_split=val_split, radar_filter=radar_filter, resume=resume, max_steps=max_steps, limit_train=limit_train,
-        limit_val=limit_val, input_scale=input_scale, image_warp=image_warp, loader=loader, amp=amp, device=device,
+        limit_val=limit_val, input_scale=input_scale, image_warp=image_warp, loader=loader, amp=amp, sync_bn=sync_bn, device=device,
         checkpoint_every=checkpoint_every, max_bad_steps=max_bad_steps, collective_timeout=collective_timeout)
     try:
         result = train(config)
@@ -140,15 +141,20 @@ def eval_command(
     workers: int = typer.Option(2, "--workers", help="DataLoader workers."),
     limit: int = typer.Option(None, "--limit", help="Evaluate only the first N samples."),
     device: str = typer.Option("auto", "--device", help="auto, cuda or cpu."),
+    timing: bool = typer.Option(False, "--timing", help="Also time the forward as the field reports FPS: ms per sample, batch 1, inputs on the device, after warm-up (synchronised on CUDA)."),
+    timing_samples: int = typer.Option(50, "--timing-samples", help="Timed forwards for --timing (cycling through the first samples)."),
+    timing_warmup: int = typer.Option(10, "--timing-warmup", help="Untimed forwards before --timing measures."),
 ) -> None:
-    """Vehicle IoU (summed over the split, threshold 0.5, batch size 1), by distance and condition."""
+    """Vehicle IoU (summed over the split, threshold 0.5, batch size 1), by distance and condition,
+    and at thresholds 0.40 / 0.45 / 0.50; --timing: forward ms per sample and FPS."""
     from car1_model.evaluate import evaluate, format_table, save_results
 
     suffix = f"_drop-{drop}" if drop else ""
     out = out or checkpoint.parent / f"eval_{cache.stem}{suffix}.json"
     gallery = gallery or out.with_suffix(".png")
     results = evaluate(checkpoint, cache, drop=drop, workers=workers, limit=limit, device=device,
-                       expect_preset=preset, gallery=gallery)
+                       expect_preset=preset, gallery=gallery, timing=timing, timing_samples=timing_samples,
+                       timing_warmup=timing_warmup)
     save_results(results, out)
     print(format_table(results))
     print(f"results: {out}\ngallery: {results.get('gallery')}")

@@ -81,12 +81,13 @@ DDP_SCRIPT = textwrap.dedent(
 
 def test_ddp_two_processes_equal_one_process_on_the_global_batch(cache, tmp_path):
     """gloo, 2 ranks x batch 1 == 1 process x batch 1 x 2 accumulation: the same samples,
-    the same per-sample batch statistics, gradients averaged the same way."""
+    the same per-sample batch statistics (--sync-bn none; synchronised BatchNorm is
+    tested in test_sync_batchnorm.py), gradients averaged the same way."""
     script = tmp_path / "ddp_train.py"
     script.write_text(DDP_SCRIPT)
     report = tmp_path / "reports"
     report.mkdir()
-    ddp = _config(cache, tmp_path / "ddp", epochs=1, max_steps=1, limit_train=2)
+    ddp = _config(cache, tmp_path / "ddp", epochs=1, max_steps=1, limit_train=2, sync_bn="none")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     done = subprocess.run(
         [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2", str(script),

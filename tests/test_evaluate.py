@@ -1,0 +1,95 @@
+"""car1 eval: IoU at thresholds 0.40 / 0.45 / 0.50 against a naive computation, and --timing."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from car1_model.metrics import IOU_THRESHOLDS, ThresholdIoU, VehicleIoU
+
+
+def _naive_iou(probs: list[np.ndarray], targets: list[np.ndarray], valids: list[np.ndarray], t: float) -> float:
+    """Percent; every cell one at a time, summed over the samples."""
+    inter = union = 0
+    for p, g, v in zip(probs, targets, valids):
+        for pc, gc, vc in zip(p.ravel(), g.ravel(), v.ravel()):
+            if vc > 0.5:
+                inter += (pc > t) and (gc > 0.5)
+                union += (pc > t) or (gc > 0.5)
+    return 100.0 * inter / union if union else float("nan")
+
+
+def test_threshold_iou_equals_a_naive_count():
+    gen = torch.Generator().manual_seed(0)
+    metric, headline = ThresholdIoU(), VehicleIoU()
+    probs, targets, valids = [], [], []
+    for _ in range(2):
+        # probabilities spread over 0.3..0.6, so each threshold keeps a different set of cells
+        prob = 0.3 + 0.3 * torch.rand(1, 1, 200, 200, generator=gen, dtype=torch.float64)
+        logits = torch.log(prob / (1 - prob)).float()
+        target = (torch.rand(1, 1, 200, 200, generator=gen) > 0.7).float()
+        valid = (torch.rand(1, 1, 200, 200, generator=gen) > 0.1).float()
+        metric.update(logits, target, valid)
+        headline.update(logits, target, valid)
+        probs.append(torch.sigmoid(logits.double()).numpy()[0, 0])  # the probabilities the metric thresholds
+        targets.append(target.numpy()[0, 0])
+        valids.append(valid.numpy()[0, 0])
+    results = metric.results()
+    assert list(results) == ["0.40", "0.45", "0.50"] and IOU_THRESHOLDS[-1] == headline.threshold
+    for t in IOU_THRESHOLDS:
+        assert results[f"{t:.2f}"] == pytest.approx(_naive_iou(probs, targets, valids, t), abs=1e-3)
+    assert results["0.50"] == pytest.approx(headline.results()["vehicle"], rel=1e-12)
+    assert results["0.40"] != results["0.45"] != results["0.50"]
+
+
+def test_eval_reports_thresholds_and_timing(train_cache, tmp_path):
+    """car1 eval --timing on tiny (CPU, 2 samples): the JSON holds the three IoUs (recomputed
+    here from the model's own outputs) and sane timing fields; the table shows both."""
+    from typer.testing import CliRunner
+
+    from car1_model import build_car1, save_checkpoint
+    from car1_model.train import build_loader, to_device
+    from cli.main import app
+
+    torch.manual_seed(0)
+    model = build_car1("tiny", mode="fusion").eval()
+    with torch.no_grad():  # probabilities around 0.45: the three thresholds differ
+        model.head.logits[-1].bias.fill_(math.log(0.45 / 0.55))
+    checkpoint = tmp_path / "model.pt"
+    save_checkpoint(model, checkpoint, train_config={"preset": "tiny", "input_scale": 0.2, "radar_filter": "devkit"})
+    out = tmp_path / "eval.json"
+    result = CliRunner().invoke(app, ["eval", "--cache", str(train_cache / "val.zarr"), "--checkpoint", str(checkpoint),
+                                      "--out", str(out), "--workers", "0", "--limit", "2", "--device", "cpu",
+                                      "--timing", "--timing-samples", "3", "--timing-warmup", "1"])
+    assert result.exit_code == 0, result.output
+    results = json.loads(out.read_text())
+    loader = build_loader(train_cache / "val.zarr", augment=False, batch_size=1, shuffle=False, drop_last=False,
+                          workers=0, seed=0, radar_filter="devkit", input_scale=0.2, limit=2)
+    probs, targets, valids = [], [], []
+    with torch.no_grad():
+        for batch in loader:
+            batch = to_device(batch, torch.device("cpu"))
+            probs.append(torch.sigmoid(model(batch)["logits_200"].double()).numpy()[0, 0])
+            targets.append(batch["target_200"].numpy()[0, 0])
+            valids.append(batch["valid_200"].numpy()[0, 0])
+    at = results["iou_at_threshold"]
+    assert list(at) == ["0.40", "0.45", "0.50"]
+    assert at["0.50"] == results["iou"]["vehicle"]  # 0.5 stays the headline
+    for t in IOU_THRESHOLDS:
+        expected = _naive_iou(probs, targets, valids, t)
+        assert (math.isnan(expected) and math.isnan(at[f"{t:.2f}"])) or at[f"{t:.2f}"] == pytest.approx(expected, abs=0.05)
+    assert at["0.40"] > 0  # the bias makes the low threshold predict vehicles: a real comparison
+    timing = results["timing"]
+    assert timing["samples"] == 3 and timing["warmup"] == 1 and timing["batch_size"] == 1 and timing["amp"] == "off"
+    assert 0 < timing["ms_per_sample_median"] and 0 < timing["ms_per_sample"] < 600_000
+    assert timing["fps"] == pytest.approx(1000.0 / timing["ms_per_sample"])
+    assert "CPU" in timing["device"] and timing["image_size"] == [64, 160]
+    assert "vehicle at threshold 0.40 / 0.45 / 0.50" in result.output and "ms/sample" in result.output
+    bad = CliRunner().invoke(app, ["eval", "--cache", str(train_cache / "val.zarr"), "--checkpoint", str(checkpoint),
+                                   "--out", str(tmp_path / "bad.json"), "--timing", "--timing-samples", "0"])
+    assert bad.exit_code == 2 and "--timing-samples 0" in bad.output
+    assert not Path(tmp_path / "bad.json").exists()

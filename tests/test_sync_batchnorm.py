@@ -1,0 +1,220 @@
+"""car1's SyncBatchNorm and ``--sync-bn``: one process against nn.BatchNorm2d; which norms each
+scope converts; 2 gloo ranks against one process on the global batch."""
+from __future__ import annotations
+
+import copy
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+
+from car1_model import build_car1
+from car1_model.ptv3 import PointBatchNorm
+from car1_model.sync_batchnorm import BEV_PARTS, IMAGE_PARTS, SyncBatchNorm, convert_sync_batchnorm
+from car1_model.synthetic import synthetic_batch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("momentum, shape", [(0.1, (4, 3, 5, 6)), (None, (4, 3, 5, 6)), (0.3, (7, 3))])
+def test_one_process_equals_batchnorm(momentum, shape, one_thread):
+    """Outputs, input / weight / bias gradients and running statistics over three training
+    steps, then the eval output, against torch's BatchNorm (an input far from zero mean)."""
+    torch.manual_seed(0)
+    reference = (nn.BatchNorm2d if len(shape) == 4 else nn.BatchNorm1d)(3, momentum=momentum).double()
+    with torch.no_grad():
+        reference.weight.uniform_(0.5, 2.0)
+        reference.bias.uniform_(-1.0, 1.0)
+    ours = SyncBatchNorm.from_batchnorm(copy.deepcopy(reference))
+    assert ours.state_dict().keys() == reference.state_dict().keys()
+    for step in range(3):
+        x = (torch.randn(*shape, dtype=torch.float64) * 3 + 20).requires_grad_()
+        x2 = x.detach().clone().requires_grad_()
+        upstream = torch.randn(*shape, dtype=torch.float64)
+        y_ref, y = reference(x), ours(x2)
+        (y_ref * upstream).sum().backward()
+        (y * upstream).sum().backward()
+        # statistics in fp32 (as under bf16 autocast), the rest in the input's dtype
+        torch.testing.assert_close(y, y_ref, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(x2.grad, x.grad, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(ours.weight.grad, reference.weight.grad, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(ours.bias.grad, reference.bias.grad, rtol=1e-6, atol=1e-6)
+        for name in ("running_mean", "running_var"):
+            torch.testing.assert_close(getattr(ours, name), getattr(reference, name), rtol=1e-5, atol=1e-5)
+        assert int(ours.num_batches_tracked) == int(reference.num_batches_tracked) == step + 1
+    reference.eval(), ours.eval()
+    x = torch.randn(*shape, dtype=torch.float64)
+    torch.testing.assert_close(ours(x), reference(x), rtol=1e-5, atol=1e-5)  # running stats agree to fp32
+
+
+def _norms(model: nn.Module) -> dict[str, type]:
+    return {name: type(m) for name, m in model.named_modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)}
+
+
+def _under(name: str, parts: tuple[str, ...]) -> bool:
+    return any(name == p or name.startswith(p + ".") for p in parts)
+
+
+def test_scopes_convert_the_bev_norms_keep_point_batchnorm_and_the_state_dict():
+    torch.manual_seed(0)
+    plain = build_car1("tiny", mode="fusion")
+    before = _norms(plain)
+    # every norm of the model is on one side or the other: a new block cannot slip through
+    point = {n for n, t in before.items() if t is PointBatchNorm}
+    assert point and all(n.startswith("radar.ptv3.") for n in point)
+    assert all(_under(n, BEV_PARTS + IMAGE_PARTS) for n in before if n not in point), before
+    assert any(_under(n, IMAGE_PARTS) for n in before) and any(_under(n, BEV_PARTS) for n in before)
+    for scope, synced in (("none", ()), ("bev", BEV_PARTS), ("all", BEV_PARTS + IMAGE_PARTS)):
+        model = convert_sync_batchnorm(copy.deepcopy(plain), scope)
+        after = _norms(model)
+        assert after.keys() == before.keys()
+        for name, kind in after.items():
+            if name in point:
+                assert kind is PointBatchNorm, (scope, name)  # the single-voxel guard stays
+            elif _under(name, synced):
+                assert kind is SyncBatchNorm, (scope, name)
+            else:
+                assert kind is before[name] and kind is nn.BatchNorm2d, (scope, name)
+        # checkpoints move between scopes and into the plain model (car1 eval)
+        state = model.state_dict()
+        assert state.keys() == plain.state_dict().keys()
+        copy.deepcopy(plain).load_state_dict(state)
+    camera = convert_sync_batchnorm(build_car1("tiny", mode="camera"), "bev")  # no radar branch: nothing to find
+    assert any(t is SyncBatchNorm for t in _norms(camera).values())
+    with pytest.raises(ValueError, match="choose one of bev, all, none"):
+        convert_sync_batchnorm(plain, "some")
+
+
+# --------------------------------------------------------------------------- 2 gloo ranks
+
+RANK_SCRIPT = textwrap.dedent(
+    """
+    import faulthandler, os, sys
+    faulthandler.dump_traceback_later(240, exit=True)
+    import torch
+    import torch.distributed as dist
+    sys.path.insert(0, os.environ["CAR1_TEST_DIR"])
+    from test_sync_batchnorm import rank_step
+
+    dist.init_process_group("gloo")
+    rank = dist.get_rank()
+    torch.save(rank_step(rank), os.path.join(sys.argv[1], f"rank{rank}.pt"))
+    dist.destroy_process_group()
+    """
+)
+
+IMAGE = (32, 96)
+
+
+def _initial_model():
+    torch.manual_seed(5)
+    return build_car1("tiny", mode="fusion").train()
+
+
+def _half(rank: int) -> dict:
+    """Rank ``rank``'s sample (its half of the global batch of 2)."""
+    return synthetic_batch(1, IMAGE, 120 + 40 * rank, seed=20 + rank)
+
+
+def _loss_weights():
+    g = torch.Generator().manual_seed(9)
+    return torch.randn(1, 1, 200, 200, generator=g), torch.randn(1, 1, 256, 256, generator=g)
+
+
+def _sample_loss(out: dict, index: slice) -> torch.Tensor:
+    """A loss that is a sum over samples, so the global batch's is the ranks' sum."""
+    w200, w256 = _loss_weights()
+    return (out["logits_200"][index] * w200).sum() + (out["aux_logits"][index] * w256).sum()
+
+
+def _state(model: nn.Module) -> dict:
+    return {"buffers": {k: v.clone() for k, v in model.state_dict().items()},
+            "grads": {k: p.grad.clone() for k, p in model.named_parameters() if p.grad is not None}}
+
+
+def rank_step(rank: int) -> dict:
+    """One training forward + backward of tiny with ``--sync-bn bev`` on this rank's sample;
+    then the image backbone alone under ``all``."""
+    model = convert_sync_batchnorm(_initial_model(), "bev")
+    torch.manual_seed(100 + rank)  # PTv3's order shuffles
+    out = model(_half(rank))
+    _sample_loss(out, slice(0, 1)).backward()
+    result = {"logits": out["logits_200"].detach(), "norm_types": {k: t.__name__ for k, t in _norms(model).items()},
+              **_state(model)}
+    everything = convert_sync_batchnorm(_initial_model(), "all")
+    everything.camera.backbone(_half(rank)["images"].flatten(0, 1))
+    result["all_backbone"] = {k: v.clone() for k, v in everything.camera.backbone.state_dict().items()}
+    return result
+
+
+def _reference() -> dict:
+    """One process: the per-rank parts (image backbone + deformable attention, PTv3 + scatter)
+    on each sample alone, in a copy each (their BatchNorms see one sample, as each rank's);
+    everything after the lifting on the global batch of 2 with plain BatchNorm."""
+    model = _initial_model()
+    per_rank = [copy.deepcopy(model) for _ in range(2)]
+    levels, point_bev, halves = [], [], [_half(r) for r in range(2)]
+    for rank, (copy_, half) in enumerate(zip(per_rank, halves)):
+        torch.manual_seed(100 + rank)
+        levels.append(copy_.camera.deformable(copy_.camera.backbone(half["images"].flatten(0, 1))))
+        point_bev.append(copy_.radar.point_bev(half["radar_points"], half["radar_features"], half["radar_offsets"]))
+    cat = lambda key: torch.cat([h[key] for h in halves])  # noqa: E731
+    camera_bev = model.camera.view(torch.cat([lv[0] for lv in levels]), cat("intrinsics"), cat("image_transform"),
+                                   cat("cam_to_ego"), IMAGE)
+    out = model.decode(camera_bev, model.radar.pyramid(torch.cat(point_bev)))
+    (_sample_loss(out, slice(0, 1)) + _sample_loss(out, slice(1, 2))).backward()
+    everything = _initial_model()
+    everything.camera.backbone(torch.cat([h["images"].flatten(0, 1) for h in halves]))
+    return {"logits": out["logits_200"].detach(), "global": _state(model), "per_rank": [_state(m) for m in per_rank],
+            "all_backbone": everything.camera.backbone.state_dict()}
+
+
+def _close(a, b, what):
+    torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=lambda m: f"{what}: {m}")
+
+
+def test_two_gloo_ranks_equal_one_process_on_the_global_batch(tmp_path, one_thread):
+    """--sync-bn bev, 2 ranks x 1 sample: the BEV norms' running statistics (and the outputs
+    and gradients) equal one process running the BEV part on the global batch; the image
+    backbone's and PTv3's statistics are each rank's own. Under ``all`` the backbone's are global."""
+    script = tmp_path / "rank.py"
+    script.write_text(RANK_SCRIPT)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT), "CAR1_TEST_DIR": str(Path(__file__).parent)}
+    done = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2",
+                           str(script), str(tmp_path)], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=False) for r in (0, 1)]
+    ref = _reference()
+    kinds = ranks[0]["norm_types"]
+    assert {k for k, t in kinds.items() if t == "PointBatchNorm"} and all(
+        t == "PointBatchNorm" for k, t in kinds.items() if k.startswith("radar.ptv3."))
+    bev_stats = [k for k in ref["global"]["buffers"] if k.endswith(("running_mean", "running_var"))
+                 and _under(k.rsplit(".", 1)[0], BEV_PARTS)]
+    local_stats = [k for k in ref["global"]["buffers"] if k.endswith(("running_mean", "running_var"))
+                   and k.startswith(("camera.backbone.", "radar.ptv3."))]
+    assert len(bev_stats) > 60 and len(local_stats) > 60
+    for rank, got in enumerate(ranks):
+        _close(got["logits"], ref["logits"][rank:rank + 1], f"rank {rank} logits")
+        for key in bev_stats:
+            _close(got["buffers"][key], ref["global"]["buffers"][key], f"rank {rank} {key}")
+        for key in local_stats:
+            _close(got["buffers"][key], ref["per_rank"][rank]["buffers"][key], f"rank {rank} {key}")
+        for key, grad in got["grads"].items():  # per-rank parts: this rank's own gradient
+            if key.startswith(("camera.backbone.", "camera.deformable.", "radar.ptv3.")):
+                _close(grad, ref["per_rank"][rank]["grads"][key], f"rank {rank} grad {key}")
+    for key, grad in ref["global"]["grads"].items():  # the BEV part: DDP's all-reduce adds the ranks' gradients
+        if _under(key.rsplit(".", 1)[0], BEV_PARTS):
+            _close(ranks[0]["grads"][key] + ranks[1]["grads"][key], grad, f"grad {key}")
+    # the test can tell: per-rank statistics differ between the ranks and from the global ones
+    some_bev, some_local = bev_stats[0], local_stats[0]
+    assert not torch.allclose(ref["per_rank"][0]["buffers"][some_bev], ref["global"]["buffers"][some_bev])
+    assert not torch.allclose(ranks[0]["buffers"][some_local], ranks[1]["buffers"][some_local])
+    # --sync-bn all: the image backbone's statistics are those of the 12 images of both ranks
+    for rank, got in enumerate(ranks):
+        for key, value in ref["all_backbone"].items():
+            _close(got["all_backbone"][key], value, f"rank {rank} (all) backbone {key}")
