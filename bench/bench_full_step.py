@@ -125,7 +125,7 @@ def run_step(precision: str, smoke: bool) -> dict:
             "parameters": n_params, "parameter_bytes": sum(p.numel() * p.element_size() for p in model.parameters()),
             "grad_bytes": sum(p.grad.numel() * p.grad.element_size() for p in model.parameters() if p.grad is not None),
             "adamw_state_bytes": state_bytes, "activation_bytes": saved.bytes, "rss_after_build_bytes": rss_model,
-            "torch": torch.__version__}
+            "load_average": os.getloadavg()[1], "torch": torch.__version__}
 
 
 def run_child(precision: str, smoke: bool) -> dict:
@@ -165,6 +165,7 @@ def report(results: list[dict], smoke: bool) -> str:
     lines = [
         "## The `full` preset, really executed on the CPU (bench/bench_full_step.py)",
         "",
+        "`python -m bench.bench_full_step`. "
         f"{machine_line()}; torch {first['torch']}, {first['threads']} intra-op threads; the cores were shared with "
         "other work, so treat the times as rough. " + ("**Smoke mode (tiny preset): not the real figures.** " if smoke else "")
         + f"One training step of `{first['preset']}` ({first['parameters'] / 1e6:.2f} M parameters, random init as "
@@ -179,6 +180,9 @@ def report(results: list[dict], smoke: bool) -> str:
         step = r["forward_s"] + r["backward_s"] + r["optimizer_s"]
         lines.append(f"| {r['precision']} | {r['forward_s']:.1f} | {r['backward_s']:.1f} | {r['optimizer_s']:.2f} | {step:.1f} | "
                      f"{r['peak_rss_bytes'] / GIB:.1f} | {r['rss_after_build_bytes'] / GIB:.1f} | {r['finite']} |")
+    loads = [f"{r['precision']} {r['load_average']:.1f}" for r in results if "load_average" in r]
+    if loads:
+        lines += ["", f"Load average (5 min) on the {os.cpu_count()} cores at the end of each step: {', '.join(loads)}."]
     labels = [label for label, _ in sorted(first["activation_bytes"].items(), key=lambda kv: -kv[1])]
     lines += ["", "Activations saved for the backward, per block, one sample (MiB; each storage counted once, parameters "
               "excluded; bf16 as CPU autocast casts them):", "",

@@ -36,6 +36,11 @@ def _channel_view(t: torch.Tensor, dim: int) -> torch.Tensor:
     return t.view(1, -1, *([1] * (dim - 2)))
 
 
+def _stats_dtype(x: torch.Tensor) -> torch.dtype:
+    """fp32 for fp32 / bf16 / fp16 inputs, fp64 for fp64 ones."""
+    return torch.float64 if x.dtype == torch.float64 else torch.float32
+
+
 class _NormaliseWithGlobalMoments(torch.autograd.Function):
     """y = (x - mean) * invstd * weight + bias with mean / invstd of the global batch; the
     backward all-reduces the two per-channel sums the input gradient needs (the standard
@@ -43,10 +48,11 @@ class _NormaliseWithGlobalMoments(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, weight, bias, mean, invstd, count, group):
-        scale = invstd if weight is None else invstd * weight.float()
-        y = (x.float() - _channel_view(mean, x.dim())) * _channel_view(scale, x.dim())
+        dtype = _stats_dtype(x)
+        scale = invstd if weight is None else invstd * weight.to(dtype)
+        y = (x.to(dtype) - _channel_view(mean, x.dim())) * _channel_view(scale, x.dim())
         if bias is not None:
-            y = y + _channel_view(bias.float(), x.dim())
+            y = y + _channel_view(bias.to(dtype), x.dim())
         ctx.save_for_backward(x, weight, mean, invstd, count)
         ctx.group = group
         return y.to(x.dtype)
@@ -56,8 +62,9 @@ class _NormaliseWithGlobalMoments(torch.autograd.Function):
         x, weight, mean, invstd, count = ctx.saved_tensors
         dims = [0, *range(2, x.dim())]
         c = lambda t: _channel_view(t, x.dim())  # noqa: E731
-        grad = grad_y.float()
-        x_hat = (x.float() - c(mean)) * c(invstd)
+        dtype = _stats_dtype(x)
+        grad = grad_y.to(dtype)
+        x_hat = (x.to(dtype) - c(mean)) * c(invstd)
         sum_grad = grad.sum(dims)
         sum_grad_x_hat = (grad * x_hat).sum(dims)
         grad_weight = sum_grad_x_hat.clone() if weight is not None and ctx.needs_input_grad[1] else None
@@ -69,7 +76,7 @@ class _NormaliseWithGlobalMoments(torch.autograd.Function):
                 dist.all_reduce(sums, group=ctx.group)
             channels = mean.shape[0]
             mean_grad, mean_grad_x_hat = sums[:channels] / count, sums[channels:] / count
-            scale = invstd if weight is None else invstd * weight.float()
+            scale = invstd if weight is None else invstd * weight.to(dtype)
             grad_x = (c(scale) * (grad - c(mean_grad) - x_hat * c(mean_grad_x_hat))).to(x.dtype)
         if grad_weight is not None:
             grad_weight = grad_weight.to(weight.dtype)
@@ -82,8 +89,8 @@ class SyncBatchNorm(_BatchNorm):
     """BatchNorm over the batch of every rank of ``process_group`` (default: the whole world) in
     training; a plain BatchNorm on its running statistics in eval, or without a process group.
 
-    Accepts any (N, C, ...) input. Statistics are computed in fp32 whatever the input dtype
-    (bf16 under autocast), from sums around the running mean (less cancellation in the
+    Accepts any (N, C, ...) input. Statistics are computed in fp32 (fp64 for fp64 inputs)
+    whatever the input dtype (bf16 under autocast), from sums around the running mean (less cancellation in the
     variance); running_var gets the unbiased global variance, as nn.BatchNorm does."""
 
     def __init__(self, num_features: int, eps: float = 1e-5, momentum: float | None = 0.1, affine: bool = True,
@@ -121,8 +128,8 @@ class SyncBatchNorm(_BatchNorm):
         group = self._group()
         dims = [0, *range(2, x.dim())]
         with torch.no_grad():  # the global moments; their gradient is in the Function's backward
-            xf = x.detach().float()
-            shift = self.running_mean.float() if self.track_running_stats else xf.new_zeros(self.num_features)
+            xf = x.detach().to(_stats_dtype(x))
+            shift = self.running_mean.to(xf.dtype) if self.track_running_stats else xf.new_zeros(self.num_features)
             centred = xf - _channel_view(shift, x.dim())
             count = xf.new_full((1,), xf.numel() / xf.shape[1])
             moments = torch.cat([centred.sum(dims), centred.square().sum(dims), count])

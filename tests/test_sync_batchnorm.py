@@ -122,8 +122,11 @@ def _half(rank: int) -> dict:
 
 
 def _loss_weights():
+    """Mean 1, not 0: the gradients then have per-channel means of their own size, which the
+    BatchNorm backward's cross-rank terms subtract (zero-mean weights would make those terms,
+    and a wrong all-reduce in them, ~1/sqrt(cells) of the gradient: invisible)."""
     g = torch.Generator().manual_seed(9)
-    return torch.randn(1, 1, 200, 200, generator=g), torch.randn(1, 1, 256, 256, generator=g)
+    return 1 + 0.5 * torch.randn(1, 1, 200, 200, generator=g), 1 + 0.5 * torch.randn(1, 1, 256, 256, generator=g)
 
 
 def _sample_loss(out: dict, index: slice) -> torch.Tensor:
@@ -137,9 +140,26 @@ def _state(model: nn.Module) -> dict:
             "grads": {k: p.grad.clone() for k, p in model.named_parameters() if p.grad is not None}}
 
 
+def _toy(sync: bool) -> nn.Module:
+    """conv-BN-ReLU-conv-BN in fp64: the synchronised backward against exact arithmetic."""
+    torch.manual_seed(3)
+    toy = nn.Sequential(nn.Conv2d(3, 4, 3, padding=1), nn.BatchNorm2d(4), nn.ReLU(), nn.Conv2d(4, 4, 1),
+                        nn.BatchNorm2d(4)).double()
+    if sync:
+        for i in (1, 4):
+            toy[i] = SyncBatchNorm.from_batchnorm(toy[i])
+    return toy
+
+
+def _toy_inputs() -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(4)
+    return (torch.randn(4, 3, 6, 5, generator=g, dtype=torch.float64) + 2,
+            1 + torch.randn(4, 4, 6, 5, generator=g, dtype=torch.float64))
+
+
 def rank_step(rank: int) -> dict:
     """One training forward + backward of tiny with ``--sync-bn bev`` on this rank's sample;
-    then the image backbone alone under ``all``."""
+    then the image backbone alone under ``all``; then the fp64 toy on this rank's half."""
     model = convert_sync_batchnorm(_initial_model(), "bev")
     torch.manual_seed(100 + rank)  # PTv3's order shuffles
     out = model(_half(rank))
@@ -149,6 +169,10 @@ def rank_step(rank: int) -> dict:
     everything = convert_sync_batchnorm(_initial_model(), "all")
     everything.camera.backbone(_half(rank)["images"].flatten(0, 1))
     result["all_backbone"] = {k: v.clone() for k, v in everything.camera.backbone.state_dict().items()}
+    toy, (x, w) = _toy(sync=True), _toy_inputs()
+    x = x[2 * rank:2 * rank + 2].requires_grad_()
+    (toy(x) * w[2 * rank:2 * rank + 2]).sum().backward()
+    result["toy"] = {"input_grad": x.grad, **_state(toy)}
     return result
 
 
@@ -204,12 +228,32 @@ def test_two_gloo_ranks_equal_one_process_on_the_global_batch(tmp_path, one_thre
             _close(got["buffers"][key], ref["global"]["buffers"][key], f"rank {rank} {key}")
         for key in local_stats:
             _close(got["buffers"][key], ref["per_rank"][rank]["buffers"][key], f"rank {rank} {key}")
-        for key, grad in got["grads"].items():  # per-rank parts: this rank's own gradient
-            if key.startswith(("camera.backbone.", "camera.deformable.", "radar.ptv3.")):
-                _close(grad, ref["per_rank"][rank]["grads"][key], f"rank {rank} grad {key}")
-    for key, grad in ref["global"]["grads"].items():  # the BEV part: DDP's all-reduce adds the ranks' gradients
-        if _under(key.rsplit(".", 1)[0], BEV_PARTS):
-            _close(ranks[0]["grads"][key] + ranks[1]["grads"][key], grad, f"grad {key}")
+    # Gradients of tiny in fp32: the two runs' forwards differ by rounding (~1e-6), which flips a
+    # few ReLU / hard-swish kinks; measured, every gradient of real size (norm > 1e-3 of the
+    # largest) agrees to < 1 % in norm (biases just before a BatchNorm have gradients that are 0
+    # up to rounding, so they are left out). The exact check of the backward is the fp64 toy below.
+    pairs = []
+    for rank, got in enumerate(ranks):  # per-rank parts: this rank's own gradient
+        pairs += [(grad, ref["per_rank"][rank]["grads"][key], f"rank {rank} grad {key}") for key, grad in got["grads"].items()
+                  if key.startswith(("camera.backbone.", "camera.deformable.", "radar.ptv3."))]
+    pairs += [(ranks[0]["grads"][key] + ranks[1]["grads"][key], grad, f"grad {key}")  # DDP adds the ranks' gradients
+              for key, grad in ref["global"]["grads"].items() if _under(key.rsplit(".", 1)[0], BEV_PARTS)]
+    largest = max(float(b.norm()) for _, b, _ in pairs)
+    checked = [(a, b, what) for a, b, what in pairs if float(b.norm()) > 1e-3 * largest]
+    assert len(checked) > 400
+    for a, b, what in checked:
+        assert float((a - b).norm()) < 0.02 * float(b.norm()), what
+    # the fp64 toy: 2 ranks x 2 samples == one process x 4 with nn.BatchNorm2d, to rounding
+    toy, (x, w) = _toy(sync=False), _toy_inputs()
+    x.requires_grad_()
+    (toy(x) * w).sum().backward()
+    expect = _state(toy)
+    torch.testing.assert_close(torch.cat([r["toy"]["input_grad"] for r in ranks]), x.grad, rtol=1e-9, atol=1e-10)
+    for key, grad in expect["grads"].items():
+        torch.testing.assert_close(ranks[0]["toy"]["grads"][key] + ranks[1]["toy"]["grads"][key], grad, rtol=1e-9, atol=1e-10)
+    for key, value in expect["buffers"].items():
+        for got in ranks:
+            torch.testing.assert_close(got["toy"]["buffers"][key], value, rtol=1e-9, atol=1e-10)
     # the test can tell: per-rank statistics differ between the ranks and from the global ones
     some_bev, some_local = bev_stats[0], local_stats[0]
     assert not torch.allclose(ref["per_rank"][0]["buffers"][some_bev], ref["global"]["buffers"][some_bev])
