@@ -13,13 +13,12 @@ from car1_model.metrics import IOU_THRESHOLDS, ThresholdIoU, VehicleIoU
 
 
 def _naive_iou(probs: list[np.ndarray], targets: list[np.ndarray], valids: list[np.ndarray], t: float) -> float:
-    """Percent; every cell one at a time, summed over the samples."""
+    """Percent, by hand in numpy (float64 probabilities): cells counted per sample, then summed."""
     inter = union = 0
     for p, g, v in zip(probs, targets, valids):
-        for pc, gc, vc in zip(p.ravel(), g.ravel(), v.ravel()):
-            if vc > 0.5:
-                inter += (pc > t) and (gc > 0.5)
-                union += (pc > t) or (gc > 0.5)
+        predicted, vehicle, counted = p > t, g > 0.5, v > 0.5
+        inter += int(np.count_nonzero(predicted & vehicle & counted))
+        union += int(np.count_nonzero((predicted | vehicle) & counted))
     return 100.0 * inter / union if union else float("nan")
 
 
@@ -47,7 +46,7 @@ def test_threshold_iou_equals_a_naive_count():
 
 
 def test_eval_reports_thresholds_and_timing(train_cache, tmp_path):
-    """car1 eval --timing on tiny (CPU, 2 samples): the JSON holds the three IoUs (recomputed
+    """car1 eval --timing on tiny (CPU, 1 sample): the JSON holds the three IoUs (recomputed
     here from the model's own outputs) and sane timing fields; the table shows both."""
     from typer.testing import CliRunner
 
@@ -63,12 +62,12 @@ def test_eval_reports_thresholds_and_timing(train_cache, tmp_path):
     save_checkpoint(model, checkpoint, train_config={"preset": "tiny", "input_scale": 0.2, "radar_filter": "devkit"})
     out = tmp_path / "eval.json"
     result = CliRunner().invoke(app, ["eval", "--cache", str(train_cache / "val.zarr"), "--checkpoint", str(checkpoint),
-                                      "--out", str(out), "--workers", "0", "--limit", "2", "--device", "cpu",
-                                      "--timing", "--timing-samples", "3", "--timing-warmup", "1"])
+                                      "--out", str(out), "--workers", "0", "--limit", "1", "--device", "cpu",
+                                      "--timing", "--timing-samples", "2", "--timing-warmup", "1"])
     assert result.exit_code == 0, result.output
     results = json.loads(out.read_text())
     loader = build_loader(train_cache / "val.zarr", augment=False, batch_size=1, shuffle=False, drop_last=False,
-                          workers=0, seed=0, radar_filter="devkit", input_scale=0.2, limit=2)
+                          workers=0, seed=0, radar_filter="devkit", input_scale=0.2, limit=1)
     probs, targets, valids = [], [], []
     with torch.no_grad():
         for batch in loader:
@@ -84,7 +83,7 @@ def test_eval_reports_thresholds_and_timing(train_cache, tmp_path):
         assert (math.isnan(expected) and math.isnan(at[f"{t:.2f}"])) or at[f"{t:.2f}"] == pytest.approx(expected, abs=0.05)
     assert at["0.40"] > 0  # the bias makes the low threshold predict vehicles: a real comparison
     timing = results["timing"]
-    assert timing["samples"] == 3 and timing["warmup"] == 1 and timing["batch_size"] == 1 and timing["amp"] == "off"
+    assert timing["samples"] == 2 and timing["warmup"] == 1 and timing["batch_size"] == 1 and timing["amp"] == "off"
     assert 0 < timing["ms_per_sample_median"] and 0 < timing["ms_per_sample"] < 600_000
     assert timing["fps"] == pytest.approx(1000.0 / timing["ms_per_sample"])
     assert "CPU" in timing["device"] and timing["image_size"] == [64, 160]

@@ -262,3 +262,19 @@ def test_two_gloo_ranks_equal_one_process_on_the_global_batch(tmp_path, one_thre
     for rank, got in enumerate(ranks):
         for key, value in ref["all_backbone"].items():
             _close(got["all_backbone"][key], value, f"rank {rank} (all) backbone {key}")
+
+
+def test_sync_bn_option_refuses_unknown_scopes(tmp_path):
+    from typer.testing import CliRunner
+
+    from car1_data.errors import Car1InputError
+    from car1_model.run_folder import RUN_SETTINGS
+    from car1_model.train import TrainConfig, check_train_options
+    from cli.main import app
+
+    result = CliRunner().invoke(app, ["train", "--cache", str(tmp_path), "--out", str(tmp_path / "run"), "--sync-bn", "half"])
+    assert result.exit_code == 2 and "--sync-bn half: choose one of bev, all, none" in result.output
+    assert not (tmp_path / "run").exists()
+    with pytest.raises(Car1InputError, match="--sync-bn half"):
+        check_train_options(TrainConfig(cache=str(tmp_path), out=str(tmp_path / "run"), sync_bn="half"))
+    assert TrainConfig(cache="c", out="o").sync_bn == "bev" and "sync_bn" in RUN_SETTINGS  # it changes results
