@@ -48,8 +48,10 @@ def run_identity(cfg: Any, train_store: Path) -> dict[str, Any]:
 
 
 def _differences(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
+    """What differs; a setting the stored run predates (an older car1, e.g. without sync_bn) is
+    not compared: that run continues with this command's value."""
     return [f"{name} {stored.get(name)!r} there, {current[name]!r} here" for name in current
-            if stored.get(name) != current[name]]
+            if name in stored and stored[name] != current[name]]
 
 
 def checkpoint_to_resume(out: Path, resume: str, identity: dict[str, Any]) -> dict[str, Any] | None:

@@ -278,3 +278,16 @@ def test_sync_bn_option_refuses_unknown_scopes(tmp_path):
     with pytest.raises(Car1InputError, match="--sync-bn half"):
         check_train_options(TrainConfig(cache=str(tmp_path), out=str(tmp_path / "run"), sync_bn="half"))
     assert TrainConfig(cache="c", out="o").sync_bn == "bev" and "sync_bn" in RUN_SETTINGS  # it changes results
+
+
+def test_a_run_from_before_sync_bn_resumes_and_a_changed_scope_is_refused(tmp_path):
+    from car1_data.errors import Car1InputError
+    from car1_model.run_folder import CHECKPOINT_FORMAT, checkpoint_to_resume
+
+    identity = {"preset": "tiny", "sync_bn": "bev", "seed": 0}
+    older = {k: v for k, v in identity.items() if k != "sync_bn"}  # written before --sync-bn existed
+    torch.save({"format": CHECKPOINT_FORMAT, "run_identity": older}, tmp_path / "last.pt")
+    assert checkpoint_to_resume(tmp_path, "auto", identity)["run_identity"] == older
+    torch.save({"format": CHECKPOINT_FORMAT, "run_identity": {**identity, "sync_bn": "none"}}, tmp_path / "last.pt")
+    with pytest.raises(Car1InputError, match="sync_bn 'none' there, 'bev' here"):
+        checkpoint_to_resume(tmp_path, "auto", identity)
