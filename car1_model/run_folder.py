@@ -28,7 +28,7 @@ from car1_data.store import read_car1_attrs
 # the number of processes and the per-process batch, as long as the effective batch is the same.
 RUN_SETTINGS: tuple[str, ...] = (
     "preset", "mode", "image_weights", "train_split", "limit_train", "radar_filter", "input_scale", "seed",
-    "epochs", "effective_batch", "lr", "weight_decay", "warmup_epochs", "grad_clip", "amp",
+    "epochs", "effective_batch", "lr", "weight_decay", "warmup_epochs", "grad_clip", "amp", "sync_bn",
 )
 CHECKPOINT_FORMAT = 2  # 2: sample position, run identity, metrics row count, skipped-step counters
 
@@ -48,8 +48,10 @@ def run_identity(cfg: Any, train_store: Path) -> dict[str, Any]:
 
 
 def _differences(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
+    """What differs; a setting the stored run predates (an older car1, e.g. without sync_bn) is
+    not compared: that run continues with this command's value."""
     return [f"{name} {stored.get(name)!r} there, {current[name]!r} here" for name in current
-            if stored.get(name) != current[name]]
+            if name in stored and stored[name] != current[name]]
 
 
 def checkpoint_to_resume(out: Path, resume: str, identity: dict[str, Any]) -> dict[str, Any] | None:
