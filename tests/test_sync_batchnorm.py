@@ -189,7 +189,7 @@ def _reference() -> dict:
         point_bev.append(copy_.radar.point_bev(half["radar_points"], half["radar_features"], half["radar_offsets"]))
     cat = lambda key: torch.cat([h[key] for h in halves])  # noqa: E731
     camera_bev = model.camera.view(torch.cat([lv[0] for lv in levels]), cat("intrinsics"), cat("image_transform"),
-                                   cat("cam_to_ego"), IMAGE)
+                                   cat("cam_to_ref"), IMAGE)
     out = model.decode(camera_bev, model.radar.pyramid(torch.cat(point_bev)))
     (_sample_loss(out, slice(0, 1)) + _sample_loss(out, slice(1, 2))).backward()
     everything = _initial_model()
