@@ -57,7 +57,9 @@ from car1_data.radar_pcd import RadarPcdError
 from car1_data.store import (
     GRIDS_STORED,
     SCHEMA_VERSION,
+    ArrayReader,
     ArraySpec,
+    array_file,
     create_store,
     describe_grids,
     encode_token,
@@ -270,7 +272,7 @@ def write_shard(shard: int, start: int, samples: list[SampleInfo], options: Prep
     specs = layout.specs()
     for spec in specs:  # an earlier attempt's file (perhaps damaged: zarr would read it to merge
         # into) and the temporary files of a writer killed mid-write (zarr writes NAME.<hex>.partial)
-        file = shard_file(layout.path, spec.name, 1 + len(spec.sample_shape), shard)
+        file = array_file(Path(layout.path) / spec.name, 1 + len(spec.sample_shape), shard)
         for stale in [file, *file.parent.glob(f"{file.name}.*.partial")]:
             stale.unlink(missing_ok=True)
     rows = {spec.name: np.zeros((len(samples), *spec.sample_shape), dtype=spec.dtype) for spec in specs}
@@ -300,11 +302,6 @@ def write_shard(shard: int, start: int, samples: list[SampleInfo], options: Prep
               "options_hash": options.options_hash(), "nonzero_rows": nonzero_rows}
     _write_json_atomic(marker_path, marker)
     return marker
-
-
-def shard_file(store: str | Path, name: str, ndim: int, shard: int) -> Path:
-    """The file of shard ``shard`` of array ``name`` (zarr v3 default chunk keys: c/k/0/...)."""
-    return Path(store) / name / "c" / str(shard) / Path(*(["0"] * (ndim - 1)))
 
 
 def _write_json_atomic(path: Path, content: dict) -> None:
@@ -649,35 +646,25 @@ def _drain(ticks, bar) -> None:
 
 # --------------------------------------------------------------------------- present and whole
 
-_EMPTY = 2**64 - 1  # a shard index entry of a chunk zarr did not write (all fill value)
-
-
 class ShardChecker:
     """Whether shard ``k`` (samples k*per .. k*per+per) of a store is present and whole in
     every array: its marker exists, was written with the store's options and is consistent
-    (start, sample count, one entry per array), and each array's shard file exists (all-zero
-    ones are written too), its index's CRC32C verifies, it indexes at least the marker's
-    rows that are not all zero, and every indexed chunk lies inside the file. (Each chunk's own CRC32C
-    is verified whenever it is read.)"""
+    (start, sample count, one entry per array), and each array's file k is present and whole
+    (``ArrayReader.file_problem``: all-zero files are written too, so a missing one is
+    damage) and indexes at least the marker's rows that are not all zero."""
 
     def __init__(self, path: Path, progress_dir: Path):
-        import zarr
-
         self.path, self.progress_dir = Path(path), Path(progress_dir)
         self.meta = read_car1_attrs(path)
         self.num_samples = int(self.meta["num_samples"])
         self.per = int(self.meta["samples_per_shard"])
         self.num_shards = -(-self.num_samples // self.per)
-        group = zarr.open_group(str(path), mode="r")
-        self.arrays = []
-        for name, member in group.members(max_depth=None):
-            if isinstance(member, zarr.Array):
-                shard_shape = tuple(member.shards or member.chunks)
-                if shard_shape[0] != self.per or tuple(shard_shape[1:]) != tuple(member.shape[1:]):
-                    raise RuntimeError(f"{path}/{name}: shards of shape {shard_shape}; prepare writes one whole "
-                                       f"shard of {self.per} samples per worker, so it needs ({self.per}, *row shape)")
-                inner = int(np.prod(shard_shape) // np.prod(member.chunks)) if member.shards else 0
-                self.arrays.append((name, member.ndim, inner))
+        names = sorted(str(p.parent.relative_to(self.path)) for p in self.path.glob("*/*/zarr.json"))
+        self.readers = {name: ArrayReader(self.path, name) for name in names}
+        for name, reader in self.readers.items():
+            if not reader.direct or reader.rows_per_file != self.per:
+                raise RuntimeError(f"{path}/{name}: files of {reader.rows_per_file} samples; prepare writes one whole "
+                                   f"shard of {self.per} samples per worker, so it needs files of {self.per}")
 
     def marker(self, k: int) -> dict | None:
         try:
@@ -692,42 +679,13 @@ class ShardChecker:
         if marker is None:
             return "no marker"
         if (marker.get("options_hash") != self.meta["options_hash"] or marker.get("start") != k * self.per
-                or marker.get("samples") != rows
-                or set(marker.get("nonzero_rows", ())) != {name for name, _, _ in self.arrays}):
+                or marker.get("samples") != rows or set(marker.get("nonzero_rows", ())) != set(self.readers)):
             return "marker of another attempt"
-        for name, ndim, inner in self.arrays:
-            why = _shard_file_problem(shard_file(self.path, name, ndim, k), inner, marker["nonzero_rows"][name])
+        for name, reader in self.readers.items():
+            why = reader.file_problem(k, min_chunks=marker["nonzero_rows"][name])
             if why:
                 return f"{name}: {why}"
         return None
-
-
-def _shard_file_problem(file: Path, inner: int, nonzero: int) -> str | None:
-    """What is wrong with one shard file holding ``nonzero`` rows that are not all zero."""
-    import google_crc32c
-
-    try:
-        raw = file.read_bytes() if not inner else None
-        size = file.stat().st_size
-    except FileNotFoundError:
-        return f"{file} missing"  # every file is written, all-zero ones too
-    if not inner:  # unsharded: one chunk, CRC32C last
-        return None if google_crc32c.value(raw[:-4]) == int.from_bytes(raw[-4:], "little") else f"{file}: checksum mismatch"
-    n = 16 * inner + 4
-    if size < n:
-        return f"{file}: truncated"
-    with open(file, "rb") as f:
-        f.seek(size - n)
-        tail = f.read(n)
-    if google_crc32c.value(tail[:-4]) != int.from_bytes(tail[-4:], "little"):
-        return f"{file}: shard index checksum mismatch"
-    index = np.frombuffer(tail[:-4], dtype="<u8").reshape(inner, 2)
-    written = index[:, 0] != _EMPTY
-    if written.sum() < nonzero:
-        return f"{file}: {written.sum()} chunks, {nonzero} expected"
-    if (index[written].sum(axis=1) > size - n).any():
-        return f"{file}: a chunk lies beyond the end of the file"
-    return None
 
 
 def _shard_ranges(shards: list[int]) -> str:

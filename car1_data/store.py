@@ -228,6 +228,12 @@ _EMPTY = 2**64 - 1  # a shard index entry of a chunk that was never written
 _NUMERIC = ("uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64", "float32", "float64")
 
 
+def array_file(array_path: str | Path, ndim: int, k: int) -> Path:
+    """File k along axis 0 of an ``ndim``-d array split on axis 0 only (zarr v3 default chunk
+    keys): ``<array>/c/k/0/.../0``."""
+    return Path(array_path).joinpath("c", str(k), *(["0"] * (ndim - 1)))
+
+
 class LayoutNotHandled(Exception):
     """The array's metadata is not one of the layouts ArrayReader decodes itself."""
 
@@ -312,7 +318,7 @@ class ArrayReader:
         return self._zarr
 
     def file(self, k: int) -> Path:
-        return self.path.joinpath("c", str(k), *(["0"] * (len(self.shape) - 1)))
+        return array_file(self.path, len(self.shape), k)
 
     def _missing(self, file: Path) -> Car1InputError:
         return Car1InputError(f"{file}: shard file missing (store damaged); prepare the store again")
@@ -360,6 +366,36 @@ class ArrayReader:
             if offset != _EMPTY and k * self.rows_per_file + j < self.shape[0]:
                 out[j] = self._decode(blob[int(offset): int(offset) + int(nbytes)], file, f"chunk {j}", self.shape[1:])
         return out
+
+    def file_problem(self, k: int, min_chunks: int = 0) -> str | None:
+        """What is wrong with file k, or None when it is present and whole: it exists; one
+        chunk: its CRC32C verifies; a shard: its index's CRC32C verifies, the index lists at
+        least ``min_chunks`` written chunks and every chunk lies inside the file (each chunk's
+        own CRC32C is checked whenever it is read). Reads only the index of a shard."""
+        if not self.direct:
+            raise LayoutNotHandled(f"{self.path}: not a layout car1 checks file by file")
+        file = self.file(k)
+        self.indexes.pop(k, None)  # the file may have been rewritten since it was cached
+        try:
+            if not self.sharded:
+                self._decode(file.read_bytes(), file, "chunk", (self.rows_per_file, *self.shape[1:]))
+                return None
+            size = file.stat().st_size
+            if size < 16 * self.rows_per_file + 4:
+                return f"{file}: truncated"
+            index = self._index(k)
+        except FileNotFoundError:
+            return f"{file} missing"
+        except (Car1InputError, ValueError, RuntimeError) as err:  # a checksum, or zstd on junk
+            return str(err)
+        finally:
+            self.indexes.pop(k, None)
+        written = index[:, 0] != _EMPTY
+        if written.sum() < min_chunks:
+            return f"{file}: {int(written.sum())} chunks, {min_chunks} expected"
+        if (index[written].sum(axis=1) > size - (16 * self.rows_per_file + 4)).any():
+            return f"{file}: a chunk lies beyond the end of the file"
+        return None
 
     # -- reads
 

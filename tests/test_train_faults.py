@@ -165,10 +165,10 @@ def test_consecutive_non_finite_steps_stop_the_run_with_a_good_last_checkpoint(c
 
 
 def test_non_finite_steps_under_ddp_every_rank_skips(cache, tmp_path):
-    """2 gloo ranks: rank 1's loss is NaN in a micro-step inside no_sync (step 2); at step 3
-    only rank 0 sees an inf gradient. Every rank skips both; the weights equal a 2-rank run
-    in which those steps never happened."""
-    common = {"--epochs": 4, "--effective-batch": 4, "--workers": 0, "--checkpoint-every": 30,
+    """2 gloo ranks: rank 1's loss is NaN in a micro-step inside no_sync (epoch 1); in epoch 2
+    only rank 0 sees an inf gradient. Every rank skips both steps; the weights (BatchNorm
+    buffers included) equal the same 2-rank run stopped after its first step."""
+    common = {"--epochs": 3, "--effective-batch": 4, "--workers": 0, "--checkpoint-every": 30,
               "--nproc-per-node": 2}  # 4 samples / (2 ranks x 1 x 2 accumulation): 1 step per epoch
     spec = {"nan_loss": [[1, 1, 0]], "inf_grad": [[0, 2, 1]]}
     faulty, ref = tmp_path / "faulty", tmp_path / "reference"
@@ -177,14 +177,11 @@ def test_non_finite_steps_under_ddp_every_rank_skips(cache, tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.count("non-finite loss or gradient, step skipped") == 2  # rank 0 reports, once each
     assert [(r["epoch"], r["step"]) for r in _rows(faulty, "skipped")] == [(1, 1), (2, 1)]
-    env = faults.subprocess_env(tmp_path, ROOT)
-    for options in ({"--max-steps": 1}, {}):
-        done = subprocess.run(_cli(cache, ref, **common, **options), env=env, capture_output=True, text=True, timeout=TIMEOUT)
-        assert done.returncode == 0, done.stderr[-3000:]
-        if options:
-            _skip_samples_in_checkpoint(ref / "last.pt", 8, 4)  # epochs 1 and 2 never happened
+    assert [r["step"] for r in _rows(faulty, "train")] == [1] and [r["epoch"] for r in _rows(faulty, "val")] == [1, 2, 3]
+    done = subprocess.run(_cli(cache, ref, **common, **{"--max-steps": 1}), env=faults.subprocess_env(tmp_path, ROOT),
+                          capture_output=True, text=True, timeout=TIMEOUT)
+    assert done.returncode == 0, done.stderr[-3000:]
     _assert_same_state(faulty / "last.pt", ref / "last.pt")
-    assert [r["step"] for r in _rows(faulty, "train")] == [1, 2]
 
 
 # --------------------------------------------------------------------------- kill -9 and restarts
@@ -313,28 +310,14 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_two_nodes_of_one_process_equal_one_node_of_two(cache, tmp_path, ddp_straight):
-    """Two car1 train launches as 2 nodes x 1 process (c10d rendezvous on 127.0.0.1)."""
-    straight, _ = ddp_straight
-    run = tmp_path / "run"
-    env = faults.subprocess_env(tmp_path, ROOT, {"drop_path": 0.3})
-    nodes = {**DDP, "--nnodes": 2, "--nproc-per-node": 1, "--rdzv-endpoint": f"127.0.0.1:{_free_port()}"}
-    launches = [subprocess.Popen(_cli(cache, run, **nodes), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                 text=True) for _ in range(2)]
-    outputs = [p.communicate(timeout=TIMEOUT) for p in launches]
-    for p, (_, err) in zip(launches, outputs):
-        assert p.returncode == 0, err[-3000:]
-    assert sum("2 process(es)" in out for out, _ in outputs) == 1  # the node holding rank 0 reports
-    _assert_same_state(straight / "last.pt", run / "last.pt")
-
-
 # --------------------------------------------------------------------------- another number of processes
 
 
-def test_resume_on_two_processes_keeps_the_global_sample_order(cache, tmp_path, one_thread):
-    """1 process x batch 1 x accumulation 2 stopped after step 1, resumed as 2 processes x
-    batch 1: every optimiser step trains on the samples of the one-replica shuffled order
-    (DistributedSampler, seed, epoch), 2 consecutive positions per step, whoever runs it."""
+def test_resume_on_two_nodes_keeps_the_global_sample_order(cache, tmp_path, one_thread):
+    """1 process x batch 1 x accumulation 2 stopped after step 1, resumed as 2 nodes x 1
+    process x batch 1 (two car1 train launches, c10d rendezvous on 127.0.0.1): every optimiser
+    step trains on the samples of the one-replica shuffled order (DistributedSampler, seed,
+    epoch), 2 consecutive positions per step, whoever runs it."""
     from torch.utils.data import DistributedSampler
 
     from car1_data.dataset import Car1Dataset
@@ -356,10 +339,15 @@ def test_resume_on_two_processes_keeps_the_global_sample_order(cache, tmp_path, 
     finally:
         undo()
     env = faults.subprocess_env(tmp_path, ROOT, {"record": str(resumed)})
-    done = subprocess.run(_cli(cache, run, **{"--workers": 0, "--nproc-per-node": 2}), env=env,
-                          capture_output=True, text=True, timeout=TIMEOUT)
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert "batch 1 x 2 x 1 accumulation = 2" in done.stdout and "resuming" in done.stdout
+    nodes = {**DDP, "--nnodes": 2, "--nproc-per-node": 1, "--rdzv-endpoint": f"127.0.0.1:{_free_port()}"}
+    launches = [subprocess.Popen(_cli(cache, run, **nodes), env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 text=True) for _ in range(2)]
+    outputs = [p.communicate(timeout=TIMEOUT) for p in launches]
+    for p, (_, err) in zip(launches, outputs):
+        assert p.returncode == 0, err[-3000:]
+    reports = [out for out, _ in outputs if "process(es)" in out]
+    assert len(reports) == 1  # the node holding rank 0 reports
+    assert "2 process(es)" in reports[0] and "batch 1 x 2 x 1 accumulation = 2" in reports[0] and "resuming" in reports[0]
     trained = {**_step_samples(faults.read_records(first), 2), **_step_samples(faults.read_records(resumed), 1)}
     assert trained == expected
     assert [r["step"] for r in _rows(run, "train")] == [1, 2, 3, 4]
