@@ -121,23 +121,30 @@ def _rows(out: Path, kind: str) -> list[dict]:
     return [r for r in map(json.loads, (out / "metrics.jsonl").read_text().splitlines()) if r["kind"] == kind]
 
 
-def test_a_rank_without_validation_samples(cache, tmp_path, monkeypatch):
-    """limit_val=1 on 2 ranks: rank 1 validates nothing, its sums are zeros under the same
-    counter names, and the val row equals one process evaluating the saved weights on that
-    one sample. At threshold 0.5 the IoU of tiny after one step is 0 (it predicts the prior
-    everywhere), which any sum would give; predicting every cell (threshold -1) makes each
-    IoU a non-zero function of the sample's cells, so a wrong sum shows."""
+def test_a_rank_without_validation_samples_nor_radar_points_fusion(cache, tmp_path, monkeypatch):
+    """Two faults rank 1 meets alone, in one launch (fusion, 2 steps, limit_val=1):
+    - its batches hold no radar points (an empty sweep): PTv3 still gets a (zero) gradient on
+      that rank, so DDP's all-reduce completes and both steps are taken;
+    - it has no validation sample: its sums are zeros under the same counter names, and the
+      val row equals one process evaluating the saved weights on that one sample. At
+      threshold 0.5 the IoU of tiny after two steps is 0 (it predicts the prior everywhere),
+      which any sum would give; predicting every cell (threshold -1) makes each IoU a
+      non-zero function of the sample's cells, so a wrong sum shows."""
     from car1_model import load_checkpoint
     from car1_model import train as train_module
     from car1_model.metrics import FIXED_COUNTERS, VehicleIoU
 
     out = tmp_path / "run"
-    code, log, elapsed, ranks = _launch(tmp_path, _config(cache, out, limit_val=1), {"iou_threshold": -1.0})
+    config = _config(cache, out, mode="fusion", limit_train=4, max_steps=2, limit_val=1)
+    code, log, elapsed, ranks = _launch(tmp_path, config, {"no_radar_on_rank1": True, "iou_threshold": -1.0})
     assert code == 0, log[-3000:]
     assert elapsed < BOUND_S, elapsed
-    assert [r["result"]["step"] for r in (ranks[0], ranks[1])] == [1, 1]
-    # a training batch each, then the one validation batch on rank 0 and none on rank 1
-    assert len(ranks[0]["radar_points_fed"]) == 2 and len(ranks[1]["radar_points_fed"]) == 1
+    assert [r["result"]["step"] for r in (ranks[0], ranks[1])] == [2, 2]
+    # two training batches each, then the one validation batch on rank 0 and none on rank 1
+    assert len(ranks[0]["radar_points_fed"]) == 3 and min(ranks[0]["radar_points_fed"]) > 0
+    assert ranks[1]["radar_points_fed"] == [0, 0]
+    assert [r["step"] for r in _rows(out, "train")] == [1, 2]
+    assert all(math.isfinite(r["grad_norm"]) and r["grad_norm"] > 0 for r in _rows(out, "train"))
     (row,) = _rows(out, "val")
     ddp_iou = {k: v for k, v in row.items() if k.startswith("vehicle")}
     assert sorted(ddp_iou) == sorted(FIXED_COUNTERS)
@@ -154,20 +161,6 @@ def test_a_rank_without_validation_samples(cache, tmp_path, monkeypatch):
     finally:
         torch.set_num_threads(threads)
     assert ddp_iou == single
-
-
-def test_a_rank_without_radar_points_fusion(cache, tmp_path):
-    """Rank 1's batches hold no radar points (an empty sweep): PTv3 still gets a (zero)
-    gradient on that rank, so DDP's all-reduce completes and both steps are taken."""
-    out = tmp_path / "run"
-    code, log, elapsed, ranks = _launch(tmp_path, _config(cache, out, mode="fusion", limit_train=4, max_steps=2),
-                                        {"no_radar_on_rank1": True})
-    assert code == 0, log[-3000:]
-    assert elapsed < BOUND_S, elapsed
-    assert [r["result"]["step"] for r in (ranks[0], ranks[1])] == [2, 2]
-    assert set(ranks[1]["radar_points_fed"]) == {0} and min(ranks[0]["radar_points_fed"]) > 0
-    assert [r["step"] for r in _rows(out, "train")] == [1, 2]
-    assert all(math.isfinite(r["grad_norm"]) and r["grad_norm"] > 0 for r in _rows(out, "train"))
 
 
 def test_radar_mode_without_radar_points_then_a_loader_error(cache, tmp_path):
