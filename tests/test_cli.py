@@ -23,11 +23,14 @@ def test_help_lists_commands_and_each_has_help():
     assert "inspect" in commands
     out = run_car1("--help")
     assert out.returncode == 0
-    for command in commands:
+    from typer.testing import CliRunner
+
+    runner = CliRunner()
+    for command in commands:  # each command's help in this process (the entry point is tested above)
         assert command in out.stdout
-        sub = run_car1(command, "--help")
-        assert sub.returncode == 0, command
-        assert "Usage" in sub.stdout and "--help" in sub.stdout and "default" in sub.stdout, command
+        sub = runner.invoke(app, [command, "--help"], terminal_width=200)
+        assert sub.exit_code == 0, command
+        assert "Usage" in sub.output and "--help" in sub.output and "default" in sub.output, command
 
 
 @pytest.mark.parametrize(
