@@ -326,8 +326,7 @@ def _array_names(group) -> list[str]:
 def test_kill_9_then_resume_equals_uninterrupted(real_dataroot, tmp_path):
     args = ["--dataroot", str(real_dataroot), "--version", REAL_VERSION, "--split", "val", "--radar-sweeps", "1",
             "--limit", "12", "--samples-per-shard", "3", "--workers", "1"]
-    reference = _run_cli(*args, "--out", str(tmp_path / "reference"))
-    assert reference.wait(timeout=300) == 0, reference.stderr.read()
+    prepare(_options(real_dataroot, tmp_path / "reference", limit=12, samples_per_shard=3))  # the same, in process
     out = tmp_path / "killed"
     victim = _run_cli(*args, "--out", str(out), start_new_session=True)
     progress = progress_path(out, "val")
@@ -345,9 +344,9 @@ def test_kill_9_then_resume_equals_uninterrupted(real_dataroot, tmp_path):
     assert resumed.wait(timeout=300) == 0, resumed.stderr.read()
     _assert_stores_equal(tmp_path / "reference" / "val.zarr", out / "val.zarr")
     assert not progress.exists()
-    # the same command on a complete store does nothing
-    again = _run_cli(*args, "--out", str(out))
-    assert again.wait(timeout=300) == 0 and "already complete" in again.stdout.read()
+    # the same options on a complete store do nothing
+    [again] = prepare(_options(real_dataroot, out, limit=12, samples_per_shard=3))
+    assert again.already_complete
 
 
 def _dataroot_copy(real_dataroot: Path, tmp_path: Path) -> Path:
