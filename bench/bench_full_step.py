@@ -166,8 +166,9 @@ def report(results: list[dict], smoke: bool) -> str:
         "## The `full` preset, really executed on the CPU (bench/bench_full_step.py)",
         "",
         "`python -m bench.bench_full_step`. "
-        f"{machine_line()}; torch {first['torch']}, {first['threads']} intra-op threads; the cores were shared with "
-        "other work, so treat the times as rough. " + ("**Smoke mode (tiny preset): not the real figures.** " if smoke else "")
+        f"{machine_line()}; torch {first['torch']}, {first['threads']} intra-op threads. The load average below says how "
+        "busy the cores were; the step is the first (cold) one and is timed with the saved-tensor hooks that count "
+        "activations on, so its times are an upper bound. " + ("**Smoke mode (tiny preset): not the real figures.** " if smoke else "")
         + f"One training step of `{first['preset']}` ({first['parameters'] / 1e6:.2f} M parameters, random init as "
         f"`--image-weights none`) on one synthetic sample: 6 x {h} x {w} images, {first['radar_points']} radar points; "
         "forward + loss, backward, AdamW step. Each precision ran in its own process; peak memory is that process's "
