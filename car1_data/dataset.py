@@ -45,7 +45,7 @@ from car1_data.augment import (
     transform_radar,
     warp_image,
 )
-from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, IMAGE_HEIGHT, IMAGE_WIDTH, RADAR_POINT_COLUMNS, BevGrid
+from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, RADAR_POINT_COLUMNS, BevGrid
 from car1_data.errors import Car1InputError
 from car1_data.images import dct_scaled_size, scale_matrix
 from car1_data.radar_accumulate import encode_radar_features
@@ -106,7 +106,8 @@ class Car1Dataset(Dataset):
         self.seed = int(seed)
         self.epoch = 0
         self.tables = StoreTables.read(self.store_path)
-        self.image_scale = stored_image_scale(read_car1_attrs(self.store_path))
+        # the original 1600x900 -> stored image scaling (about the image edges), per axis
+        self.image_scale = tuple(float(v) for v in read_car1_attrs(self.store_path)["stored_image_scale"])
         # the GPU-warp path ships one decoded size per store: the decode scale that covers the
         # largest resize the augmentation may draw (the CPU warp picks one per camera)
         largest = image_aug.resize_range[1] if self.augment else image_aug.eval_resize
@@ -317,17 +318,6 @@ class Car1Dataset(Dataset):
         """(target, valid) of a store row on ``grid``, re-rasterised from footprints moved by M."""
         footprints, visibility, is_vehicle = self.boxes(row)
         return bev_labels(transform_footprints(footprints, M), visibility, is_vehicle, grid)
-
-
-def stored_image_scale(meta: dict) -> tuple[float, float]:
-    """(sx, sy): a store's images are the original 1600x900 scaled by these about the image
-    edges (attrs ``stored_image_scale``; a store written before that attr: its image_size
-    over 1600x900, which is what its resize was)."""
-    if "stored_image_scale" in meta:
-        sx, sy = meta["stored_image_scale"]
-        return float(sx), float(sy)
-    w, h = meta["image_size"]
-    return w / IMAGE_WIDTH, h / IMAGE_HEIGHT
 
 
 def decoded_intrinsics(intrinsics: np.ndarray, decode_scales: np.ndarray) -> np.ndarray:
