@@ -43,12 +43,12 @@ import gc, json, sys, time
 impl, dataroot, version = sys.argv[1:4]
 if impl == "devkit":
     from nuscenes.nuscenes import NuScenes
-    from car1_data.nuscenes_index import resolve_split
+    from car1_data.nuscenes.index import resolve_split
     from tests.devkit_index import devkit_index
 else:
-    from car1_data.nuscenes_index import build_index
-    from car1_data.nuscenes_tables import load_tables
-from car1_data.prepare import release_freed_memory
+    from car1_data.nuscenes.index import build_index
+    from car1_data.nuscenes.tables import load_tables
+from car1_data.store.prepare import release_freed_memory
 
 def status(key):
     for line in open("/proc/self/status"):

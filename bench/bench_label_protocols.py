@@ -35,7 +35,7 @@ def label_areas(store: Path, limit: int | None = None) -> dict[str, dict]:
     """protocol -> {grid -> {variant -> target cells}}, and the ignored (valid 0) cells of vis40."""
     from car1_data.conventions import GRID_200, GRID_256
     from car1_data.labels import LABEL_PROTOCOLS, protocol_boxes, protocol_by_name, protocol_cover, protocol_labels
-    from car1_data.store import StoreTables
+    from car1_data.store.layout import StoreTables
 
     tables = StoreTables.read(store)
     names = np.asarray(tables.category_names + ("",))[tables.category]
@@ -74,7 +74,7 @@ def areas_markdown(areas: dict, store_name: str) -> str:
 
 def real_store(work: Path) -> Path:
     """The real slice's val split (both scenes, 81 samples), prepared once into ``work``."""
-    from car1_data.prepare import PrepareOptions, prepare
+    from car1_data.store.prepare import PrepareOptions, prepare
 
     store = work / "real" / "val.zarr"
     if not store.exists():

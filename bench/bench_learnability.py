@@ -27,8 +27,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def trivial_baselines(train_store: Path, val_store: Path) -> dict[str, float]:
     """IoU (visible-vehicle protocol) of all-background and of the training mean-occupancy map."""
-    from car1_data.augment import labels_from_visibility_map
-    from car1_data.store import open_store
+    from car1_data.training.augment import labels_from_visibility_map
+    from car1_data.store.layout import open_store
     from car1_model.metrics import trivial_iou
 
     def targets(path: Path):

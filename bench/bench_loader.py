@@ -1,4 +1,4 @@
-"""The training loader (car1_data.loader) against a devkit on-the-fly loader and the JPEG bound.
+"""The training loader (car1_data.training.loader) against a devkit on-the-fly loader and the JPEG bound.
 
     .venv/bin/python -m bench.bench_loader [--samples 24] [--batch-size 2] [--rss-epochs 6]
 
@@ -34,7 +34,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from bench.report import machine_line, write_section
-from car1_data.augment import (
+from car1_data.training.augment import (
     bev_transform,
     check_bev_transform,
     image_pixel_transform,
@@ -54,8 +54,8 @@ from car1_data.conventions import (
     REF_CHANNEL,
     transform_from_record,
 )
-from car1_data.dataset import Car1Dataset
-from car1_data.loader import collate, make_loader, worker_init
+from car1_data.training.dataset import Car1Dataset
+from car1_data.training.loader import collate, make_loader, worker_init
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -185,7 +185,7 @@ IMAGE_FORMATS = ("original", "jpeg")
 def real_stores() -> tuple[dict, str, str]:
     """({image format: store}, dataroot, version): the v1.0-mini val split of nuscenes-real,
     1 radar sweep (the slice has no sweep files), prepared once per format under the temp dir."""
-    from car1_data.prepare import PrepareOptions, prepare
+    from car1_data.store.prepare import PrepareOptions, prepare
 
     dataroot = str((REPO / ".." / "shared" / "nuscenes-real").resolve())
     stores = {}
@@ -200,7 +200,7 @@ def real_stores() -> tuple[dict, str, str]:
 def synthetic_stores() -> tuple[dict, str, str]:
     """({image format: store}, dataroot, version): a car1 synth world (1600x900 camera JPEGs,
     7 radar sweeps) prepared with CaR1's 7 sweeps, once per format under the temp dir."""
-    from car1_data.prepare import PrepareOptions, prepare
+    from car1_data.store.prepare import PrepareOptions, prepare
     from car1_data.synth import SynthConfig, generate_world
 
     root = Path(tempfile.gettempdir()) / "car1_bench_loader_synth32"

@@ -33,8 +33,8 @@ from car1_data.conventions import (
     VEHICLE_CATEGORY_PREFIX,
     radar_capacity,
 )
-from car1_data.prepare import PrepareOptions, directory_bytes, prepare
-from car1_data.store import GRIDS_STORED, create_store, encode_token, store_arrays
+from car1_data.store.prepare import PrepareOptions, directory_bytes, prepare
+from car1_data.store.layout import GRIDS_STORED, create_store, encode_token, store_arrays
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_DATAROOT = (REPO / ".." / "shared" / "nuscenes-real").resolve()
@@ -236,7 +236,7 @@ def dataroot_bytes_per_sample(store_path: str, dataroot: Path, version: str, swe
     import zarr
     from nuscenes.nuscenes import NuScenes
 
-    from car1_data.store import decode_token
+    from car1_data.store.layout import decode_token
 
     nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
     tokens = [decode_token(t) for t in zarr.open_group(store_path, mode="r")["sample/token"][:]]
@@ -260,8 +260,8 @@ def dataroot_bytes_per_sample(store_path: str, dataroot: Path, version: str, swe
 def image_seconds_per_sample(dataroot: Path, version: str, split: str, limit: int | None, image_format: str) -> float:
     """car1's own image work alone per sample (the 6 cameras as prepare stores them: the file
     read and its header checked for ``original``; DCT-scaled decode + encode for ``jpeg``)."""
-    from car1_data.images import stored_jpeg
-    from car1_data.nuscenes_index import build_index
+    from car1_data.nuscenes.images import stored_jpeg
+    from car1_data.nuscenes.index import build_index
 
     index = build_index(dataroot, version, split, radar_sweeps=1, limit=limit, progress=False)
     started = time.perf_counter()

@@ -42,9 +42,9 @@ SAMPLES_PER_SHARD = 4  # several shards even in the smallest world, so the worke
 
 _INDEX_PROBE = r"""
 import gc, json, pickle, sys, time
-from car1_data.nuscenes_index import build_index  # imported before the clock and the RSS baseline start
-from car1_data.nuscenes_tables import load_tables
-from car1_data.prepare import release_freed_memory
+from car1_data.nuscenes.index import build_index  # imported before the clock and the RSS baseline start
+from car1_data.nuscenes.tables import load_tables
+from car1_data.store.prepare import release_freed_memory
 
 def status(key):
     for line in open("/proc/self/status"):

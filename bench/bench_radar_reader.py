@@ -14,7 +14,7 @@ from pathlib import Path
 from nuscenes.utils.data_classes import RadarPointCloud
 
 from bench.report import machine_line, write_section
-from car1_data.radar_pcd import radar_points_to_matrix, read_radar_pcd
+from car1_data.nuscenes.radar_pcd import radar_points_to_matrix, read_radar_pcd
 
 DEVKIT_DISABLED = dict(invalid_states=list(range(18)), dynprop_states=list(range(8)), ambig_states=list(range(5)))
 

@@ -31,8 +31,8 @@ import numpy as np
 
 from bench.report import machine_line, write_section
 from car1_data.conventions import CAMERA_ORDER, RADAR_FEATURE_NAMES, RADAR_POINT_COLUMNS
-from car1_data.radar_accumulate import encode_radar_features
-from car1_data.store import SCHEMA_VERSION, ArraySpec, ArrayReader, ProcessReaders, StoreTables, create_store, encode_token, store_arrays
+from car1_data.nuscenes.radar_accumulate import encode_radar_features
+from car1_data.store.layout import SCHEMA_VERSION, ArraySpec, ArrayReader, ProcessReaders, StoreTables, create_store, encode_token, store_arrays
 
 PER_SHARD = 32
 RADAR_CAPACITY, BOX_CAPACITY, JPEG_CAPACITY = 625, 64, 4096
@@ -112,7 +112,7 @@ def measure_layout(path: Path, small: list[str], repeats: int) -> dict:
     import tensorstore as ts
     import zarr
 
-    from car1_data.dataset import Car1Dataset
+    from car1_data.training.dataset import Car1Dataset
 
     def zarr_whole():
         group = zarr.open_group(str(path), mode="r")
@@ -154,7 +154,7 @@ def measure_layout(path: Path, small: list[str], repeats: int) -> dict:
 
 def real_radar_points(limit: int) -> list[np.ndarray]:
     """Radar points (valid rows) of the first ``limit`` samples of the real slice's val split."""
-    from car1_data.prepare import PrepareOptions, prepare
+    from car1_data.store.prepare import PrepareOptions, prepare
 
     out = Path(tempfile.gettempdir()) / "car1_bench_store_real"
     (summary,) = prepare(PrepareOptions(dataroot=str(REAL_DATAROOT.resolve()), version="v1.0-mini", split="val",

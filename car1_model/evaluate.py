@@ -24,7 +24,7 @@ from tqdm import tqdm
 from car1_data.conventions import GRID_200, GRID_256
 from car1_data.labels import LABEL_PROTOCOLS, protocol_by_name
 from car1_data.errors import Car1InputError
-from car1_data.store import decode_token, open_store
+from car1_data.store.layout import decode_token, open_store
 
 from .car1 import CaR1, load_checkpoint
 from .metrics import ProtocolIoU, ThresholdIoU, VehicleIoU, condition_of

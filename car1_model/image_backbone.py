@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from car1_data.device_images import imagenet_normalise
+from car1_data.training.device_images import imagenet_normalise
 from car1_data.errors import Car1InputError
 
 from .config import ImageBackboneConfig

@@ -20,7 +20,7 @@ from typing import Any
 import torch
 
 from car1_data.errors import Car1InputError
-from car1_data.store import read_car1_attrs
+from car1_data.store.layout import read_car1_attrs
 
 from .checkpoint_data import plain_checkpoint, read_checkpoint
 

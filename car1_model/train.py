@@ -25,12 +25,12 @@ from tqdm import tqdm
 
 from car1_data.conventions import GRID_200, GRID_256
 from car1_data.errors import Car1InputError
-from car1_data.augment import ImageAugConfig
-from car1_data.dataset import Car1Dataset
-from car1_data.device_images import finish_images
+from car1_data.training.augment import ImageAugConfig
+from car1_data.training.dataset import Car1Dataset
+from car1_data.training.device_images import finish_images
 from car1_data.labels import LABEL_PROTOCOLS
-from car1_data.loader import WORKER_TYPES, make_loader
-from car1_data.store import open_store
+from car1_data.training.loader import WORKER_TYPES, make_loader
+from car1_data.store.layout import open_store
 
 from .car1 import CaR1, count_parameters
 from .config import config_from_dict, config_to_dict, preset

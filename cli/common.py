@@ -8,7 +8,7 @@ from typing import Callable, TypeVar
 import typer
 
 from car1_data.errors import Car1InputError
-from car1_data.radar_pcd import RadarPcdError
+from car1_data.nuscenes.radar_pcd import RadarPcdError
 
 F = TypeVar("F", bound=Callable)
 

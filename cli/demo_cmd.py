@@ -32,9 +32,9 @@ def demo(
 ) -> None:
     """Synthesise a world, prepare it, train the tiny preset, evaluate, print the IoU table."""
     from car1_data.errors import Car1InputError
-    from car1_data.prepare import PrepareOptions, prepare
+    from car1_data.store.prepare import PrepareOptions, prepare
     from car1_data.synth import SynthConfig, generate_world
-    from car1_data.visualize import save_sample_png
+    from car1_data.training.visualize import save_sample_png
     from car1_model.evaluate import evaluate, format_table, save_results
     from car1_model.train import TrainConfig, train
 

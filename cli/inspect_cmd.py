@@ -12,9 +12,9 @@ import typer
 
 from car1_data.conventions import MIN_TARGET_VISIBILITY, RADAR_ORDER, VEHICLE_CATEGORY_PREFIX
 from car1_data.errors import Car1InputError
-from car1_data.nuscenes_index import NuScenesIndex, build_index
-from car1_data.prepare import progress_path, store_path
-from car1_data.store import SCHEMA_VERSION, ArrayReader, check_schema, read_car1_attrs, store_arrays
+from car1_data.nuscenes.index import NuScenesIndex, build_index
+from car1_data.store.prepare import progress_path, store_path
+from car1_data.store.layout import SCHEMA_VERSION, ArrayReader, check_schema, read_car1_attrs, store_arrays
 from cli.common import input_errors_exit_2
 from cli.app import app
 

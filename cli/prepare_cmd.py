@@ -7,8 +7,8 @@ from typing import Optional
 
 import typer
 
-from car1_data.cpus import usable_cpus
-from car1_data.prepare import PrepareAborted, PrepareOptions, parse_part, prepare
+from car1_data.store.cpus import usable_cpus
+from car1_data.store.prepare import PrepareAborted, PrepareOptions, parse_part, prepare
 from cli.app import app
 from cli.common import fail, input_errors_exit_2
 

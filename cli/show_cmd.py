@@ -22,7 +22,7 @@ def show(
     """Draw sample INDEX of a store: the 6 camera images with projected boxes, and the BEV
     (vehicle mask, ignored visibility-1 cells, box footprints, radar points coloured by speed,
     ego; forward up, left to the left)."""
-    from car1_data.visualize import save_sample_png
+    from car1_data.training.visualize import save_sample_png
 
     if grid not in GRIDS:
         raise Car1InputError(f"--grid {grid}: choose one of {', '.join(GRIDS)}")

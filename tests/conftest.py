@@ -50,7 +50,7 @@ def train_cache(real_dataroot, tmp_path_factory) -> Path:
     mini_val and val splits of the slice: two different scenes), 1 radar sweep."""
     import os
 
-    from car1_data.prepare import PrepareOptions, prepare
+    from car1_data.store.prepare import PrepareOptions, prepare
 
     out = tmp_path_factory.mktemp("cache")
     for split in ("mini_val", "val"):

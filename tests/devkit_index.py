@@ -1,5 +1,5 @@
 """The plain-data index built through nuscenes-devkit: the independent reference that car1's
-own table reader (car1_data/nuscenes_tables.py + nuscenes_index.py) must equal field by field.
+own table reader (car1_data/nuscenes/tables.py + nuscenes_index.py) must equal field by field.
 
 This is how car1 built its index before it read the tables itself: every join is the
 devkit's (``nusc.get``, ``sample['data']``, ``sample['anns']``, ``category_name``), every
@@ -22,7 +22,7 @@ from car1_data.conventions import (
     transform_from_record,
     yaw_of_rotation,
 )
-from car1_data.nuscenes_index import Annotations, CameraFrame, NuScenesIndex, RadarSweep, SampleInfo, SceneInfo
+from car1_data.nuscenes.index import Annotations, CameraFrame, NuScenesIndex, RadarSweep, SampleInfo, SceneInfo
 
 
 def devkit_splits() -> dict[str, list[str]]:

@@ -58,7 +58,7 @@ def install_from_env() -> None:
         return
     spec = json.loads(os.environ[ENV])
     record = Path(spec["record"])
-    import car1_data.prepare as prepare
+    import car1_data.store.prepare as prepare
     from zarr.storage import LocalStore
 
     write_shard, run_shards, store_set = prepare.write_shard, prepare._run_shards, LocalStore.set

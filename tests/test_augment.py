@@ -1,4 +1,4 @@
-"""Augmentation maths (car1_data/augment.py): pixel transforms, BEV matrices, radar and boxes.
+"""Augmentation maths (car1_data/training/augment.py): pixel transforms, BEV matrices, radar and boxes.
 
 No store needed: synthetic images and boxes. The store-backed checks (stored masks, real
 images) are in tests/test_dataset.py.
@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from car1_data.augment import (
+from car1_data.training.augment import (
     BevAugConfig,
     BevAugParams,
     ImageAugConfig,

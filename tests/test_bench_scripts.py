@@ -127,7 +127,7 @@ def test_label_protocols_script_smoke_mode(train_cache):
     import numpy as np
 
     from bench import bench_label_protocols as bench
-    from car1_data.dataset import Car1Dataset
+    from car1_data.training.dataset import Car1Dataset
 
     markdown = bench.main(["--smoke", "--store", str(train_cache / "val.zarr"), "--work", str(train_cache / "bench-work")])
     assert "Smoke mode: nothing written" in markdown and "| simplebev | 200 |" in markdown

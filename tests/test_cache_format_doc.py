@@ -48,8 +48,8 @@ def test_reading_example_is_short_and_imports_no_car1():
 
 def test_reading_example_runs_and_reads_the_right_things(small_store):
     from car1_data.conventions import GRID_200, RADAR_POINT_COLUMNS
-    from car1_data.images import decode_jpeg
-    from car1_data.store import open_store
+    from car1_data.nuscenes.images import decode_jpeg
+    from car1_data.store.layout import open_store
 
     code = reading_example().replace(EXAMPLE_PATH_LITERAL, repr(str(small_store)))
     namespace: dict = {}
@@ -73,7 +73,7 @@ def test_reading_example_runs_and_reads_the_right_things(small_store):
 def test_every_store_array_is_documented_and_vice_versa(small_store):
     import zarr
 
-    from car1_data.store import read_car1_attrs, store_arrays
+    from car1_data.store.layout import read_car1_attrs, store_arrays
 
     meta = read_car1_attrs(small_store)
     specs = {s.name: s for s in store_arrays(meta["radar"]["capacity"], meta["boxes"]["capacity"], meta["jpeg_capacity"])}
@@ -129,7 +129,7 @@ def test_xarray_example_runs_and_reads_the_right_things(small_store):
 
 
 def test_documented_attrs_exist(small_store):
-    from car1_data.store import read_car1_attrs
+    from car1_data.store.layout import read_car1_attrs
 
     meta = read_car1_attrs(small_store)
     text = DOC.read_text()

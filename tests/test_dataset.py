@@ -13,14 +13,14 @@ import pytest
 import simplejpeg
 import torch
 
-from car1_data.augment import ImageAugParams, denormalise_to_rgb, image_pixel_transform, warp_image
+from car1_data.training.augment import ImageAugParams, denormalise_to_rgb, image_pixel_transform, warp_image
 from car1_data.conventions import GRID_200, GRID_256, RADAR_FEATURE_NAMES, RADAR_POINT_COLUMNS
-from car1_data.dataset import Car1Dataset
+from car1_data.training.dataset import Car1Dataset
 from car1_data.errors import Car1InputError
-from car1_data.images import decode_scaled, scale_matrix
-from car1_data.loader import collate, make_loader
-from car1_data.radar_accumulate import encode_radar_features
-from car1_data.store import open_store
+from car1_data.nuscenes.images import decode_scaled, scale_matrix
+from car1_data.training.loader import collate, make_loader
+from car1_data.nuscenes.radar_accumulate import encode_radar_features
+from car1_data.store.layout import open_store
 
 STORE_SAMPLES = 10
 COL = {name: k for k, name in enumerate(RADAR_POINT_COLUMNS)}
@@ -29,7 +29,7 @@ FEAT = {name: k for k, name in enumerate(RADAR_FEATURE_NAMES)}
 
 @pytest.fixture(scope="module")
 def store(real_dataroot, tmp_path_factory) -> Path:
-    from car1_data.prepare import PrepareOptions, prepare
+    from car1_data.store.prepare import PrepareOptions, prepare
 
     out = tmp_path_factory.mktemp("loader_store")
     prepare(PrepareOptions(dataroot=str(real_dataroot), version="v1.0-mini", split="val", out=str(out),
@@ -205,7 +205,7 @@ def test_device_warp_of_stored_images_equals_the_loader_warp(store, group) -> No
     """warp_images=False ships the decoded stored JPEGs; finish_images (grid_sample with the
     same A) gives the loader's own network images within OpenCV's 1/32-pixel weight rounding."""
     from car1_data.conventions import IMAGENET_MEAN, IMAGENET_STD
-    from car1_data.device_images import finish_images
+    from car1_data.training.device_images import finish_images
 
     on_cpu = Car1Dataset(store, augment=True, seed=4, image_dtype="uint8")
     for_device = Car1Dataset(store, augment=True, seed=4, warp_images=False)
@@ -378,8 +378,8 @@ def test_a_small_dev_shm_falls_back_to_loader_threads_with_a_warning(store, monk
     process on the node. The need is the batch's bytes counted by hand (decoded stored images,
     what the GPU warp ships); with less free (a fake 64 MB, a container's default) the loader
     uses threads and says so in one line; with enough it keeps worker processes."""
-    from car1_data import loader as loader_module
-    from car1_data.loader import Car1Loader, ThreadLoader, shared_memory_need
+    from car1_data.training import loader as loader_module
+    from car1_data.training.loader import Car1Loader, ThreadLoader, shared_memory_need
 
     dataset = Car1Dataset(store, sample_indices=range(4), image_dtype="uint8", warp_images=False)
     sample = dataset[0]

@@ -35,7 +35,7 @@ RANK_SCRIPT = textwrap.dedent(
     faulthandler.dump_traceback_later(float(os.environ["CAR1_TEST_WATCHDOG_S"]), exit=True)
     import torch
     import car1_model.train as train_module
-    from car1_data.dataset import Car1Dataset
+    from car1_data.training.dataset import Car1Dataset
     from car1_data.errors import Car1InputError
 
     config, report_dir, faults = json.loads(sys.argv[1]), sys.argv[2], json.loads(sys.argv[3])

@@ -151,7 +151,7 @@ def test_protocol_iou_equals_a_naive_count():
 def test_skip_scene_start_leaves_out_the_first_two_samples_of_every_scene(train_cache, real_nusc):
     """--skip-scene-start 2 keeps what the CaR1 authors' loader evaluates: every sample but the
     first two of its scene (counted along the devkit's prev links), on both real scenes."""
-    from car1_data.store import StoreTables
+    from car1_data.store.layout import StoreTables
     from car1_model.evaluate import positions_after_scene_start
 
     def scene_position(token: str) -> int:

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import simplejpeg
 
-from car1_data.augment import decode_eighths, image_pixel_transform
+from car1_data.training.augment import decode_eighths, image_pixel_transform
 from car1_data.conventions import CAMERA_ORDER
-from car1_data.images import (
+from car1_data.nuscenes.images import (
     SIMD_EIGHTHS,
     covering_eighths,
     dct_eighths,
@@ -116,7 +116,7 @@ def test_jpeg_format_equals_an_area_resize_at_the_exact_scale(tmp_path, scale):
 
 @pytest.fixture(scope="module")
 def format_stores(real_dataroot, tmp_path_factory) -> dict[str, Path]:
-    from car1_data.prepare import PrepareOptions, prepare
+    from car1_data.store.prepare import PrepareOptions, prepare
 
     out = tmp_path_factory.mktemp("image_format")
     stores = {}
@@ -131,7 +131,7 @@ def format_stores(real_dataroot, tmp_path_factory) -> dict[str, Path]:
 def test_stores_hold_the_files_or_5_8_images_with_their_intrinsics(format_stores, real_nusc):
     import zarr
 
-    from car1_data.store import decode_token, read_car1_attrs
+    from car1_data.store.layout import decode_token, read_car1_attrs
 
     expected = {"original": ([1600, 900], [1.0, 1.0]), "jpeg": ([1000, 563], [0.625, 0.625])}
     for image_format, store in format_stores.items():
@@ -180,7 +180,7 @@ def test_box_corners_project_through_AK_to_the_same_pixels_in_both_formats(forma
     unscaled 1600x900 image)."""
     import zarr
 
-    from car1_data.dataset import Car1Dataset
+    from car1_data.training.dataset import Car1Dataset
 
     datasets = {(fmt, warp): Car1Dataset(format_stores[fmt], augment=True, seed=5, warp_images=warp)
                 for fmt, warp in (("original", True), ("original", False), ("jpeg", True))}
@@ -211,7 +211,7 @@ def test_box_corners_project_through_AK_to_the_same_pixels_in_both_formats(forma
 def _params_of(dataset, epoch: int, index: int, cam: int):
     """The image augmentation the dataset drew for (epoch, index, cam), drawn again in the
     dataset's documented order (BEV first, then cameras in CAMERA_ORDER)."""
-    from car1_data.augment import sample_bev_augmentation, sample_image_augmentation
+    from car1_data.training.augment import sample_bev_augmentation, sample_image_augmentation
 
     rng = dataset.rng(index, epoch)
     sample_bev_augmentation(rng, dataset.bev_aug)
@@ -225,9 +225,9 @@ def test_network_images_agree_between_formats(format_stores):
     the device warp (grid_sample)."""
     import torch
 
-    from car1_data.dataset import Car1Dataset
-    from car1_data.device_images import finish_images
-    from car1_data.loader import collate
+    from car1_data.training.dataset import Car1Dataset
+    from car1_data.training.device_images import finish_images
+    from car1_data.training.loader import collate
 
     std = torch.tensor([0.229, 0.224, 0.225]).view(3, 1, 1) * 255
     mean = torch.tensor([0.485, 0.456, 0.406]).view(3, 1, 1) * 255
@@ -254,7 +254,7 @@ def test_network_images_agree_between_formats(format_stores):
 
 def test_unknown_image_format_is_one_clear_line():
     from car1_data.errors import Car1InputError
-    from car1_data.prepare import PrepareOptions
+    from car1_data.store.prepare import PrepareOptions
 
     with pytest.raises(Car1InputError, match=r"^--image-format png: choose original or jpeg$"):
         PrepareOptions(dataroot="d", version="v", split="val", out="o", image_format="png").validate()

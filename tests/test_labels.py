@@ -214,9 +214,9 @@ def _devkit_footprints_in_ref(nusc, token):
 def test_dataset_protocols_equal_independent_fillpoly_on_the_real_slice(train_cache, real_nusc, name):
     """Car1Dataset's targets under each protocol, un-augmented and under a BEV transform, equal the
     independent rasterisation of the devkit's boxes (moved by the same M here), cell for cell."""
-    from car1_data.augment import BevAugParams, bev_transform, eval_image_augmentation
-    from car1_data.dataset import Car1Dataset
-    from car1_data.store import open_store
+    from car1_data.training.augment import BevAugParams, bev_transform, eval_image_augmentation
+    from car1_data.training.dataset import Car1Dataset
+    from car1_data.store.layout import open_store
 
     ds = Car1Dataset(train_cache / "val.zarr", label_protocol=name, extra_label_protocols=LABEL_PROTOCOLS)
     own_variant = protocol_by_name(name).train_variant

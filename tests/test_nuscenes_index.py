@@ -15,8 +15,8 @@ from pyquaternion import Quaternion
 from car1_data.boxes import box_corners
 from car1_data.conventions import CAMERA_ORDER, RADAR_ORDER, compose, invert, transform_points
 from car1_data.errors import Car1InputError
-from car1_data.nuscenes_index import NUSCENES_TABLES, build_index, check_dataroot
-from car1_data.nuscenes_tables import load_tables, official_splits
+from car1_data.nuscenes.index import NUSCENES_TABLES, build_index, check_dataroot
+from car1_data.nuscenes.tables import load_tables, official_splits
 from tests.conftest import HAS_DEVKIT, REAL_VERSION, requires_devkit
 
 if HAS_DEVKIT:  # the reference; without it the tests that use it skip (NO_DEVKIT)

@@ -19,10 +19,10 @@ from pyquaternion import Quaternion
 
 from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, RADAR_FEATURE_NAMES, RADAR_ORDER, RADAR_POINT_COLUMNS
 from car1_data.errors import Car1InputError
-from car1_data.images import scale_matrix
-from car1_data.prepare import PrepareOptions, prepare, progress_path
-from car1_data.radar_accumulate import encode_radar_features
-from car1_data.store import decode_token, open_store, read_car1_attrs
+from car1_data.nuscenes.images import scale_matrix
+from car1_data.store.prepare import PrepareOptions, prepare, progress_path
+from car1_data.nuscenes.radar_accumulate import encode_radar_features
+from car1_data.store.layout import decode_token, open_store, read_car1_attrs
 from tests.conftest import HAS_DEVKIT, NO_DEVKIT, REAL_VERSION
 
 if HAS_DEVKIT:  # the reference; without it the tests that use it skip (NO_DEVKIT)

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 import zarr
 
-from car1_data import prepare as prepare_module
-from car1_data.cpus import cgroup_cpu_quota, usable_cpus
+from car1_data.store import prepare as prepare_module
+from car1_data.store.cpus import cgroup_cpu_quota, usable_cpus
 from car1_data.errors import Car1InputError
-from car1_data.prepare import PrepareOptions, parse_part, part_shards, prepare, progress_path
-from car1_data.store import open_store, read_car1_attrs
+from car1_data.store.prepare import PrepareOptions, parse_part, part_shards, prepare, progress_path
+from car1_data.store.layout import open_store, read_car1_attrs
 from tests.prepare_faults import read_rows, subprocess_env
 
 REPO = Path(__file__).resolve().parents[1]
@@ -191,7 +191,7 @@ def test_abort_lines_name_what_happened(tmp_path):
     import errno
     from concurrent.futures.process import BrokenProcessPool
 
-    from car1_data.prepare import PrepareAborted, SampleError, _abort_error
+    from car1_data.store.prepare import PrepareAborted, SampleError, _abort_error
 
     store = tmp_path / "train.zarr"
     opts = PrepareOptions(dataroot="d", version="v", split="train", out=str(tmp_path), part=(1, 4))
@@ -290,7 +290,7 @@ def test_a_store_written_on_the_other_stack_reads_identically(synth_world, refer
     """The same prepare on the other stack (numpy 1 + zarr 3.1.5 against numpy 2 + the newest
     zarr): the same attrs and every array equal, read here; and this stack's loader gives the
     same samples from either store."""
-    from car1_data.dataset import Car1Dataset
+    from car1_data.training.dataset import Car1Dataset
 
     other = subprocess.run([OTHER_PYTHON, "-c", "import numpy, zarr; print(numpy.__version__, zarr.__version__)"],
                            capture_output=True, text=True, check=True).stdout.split()

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from car1_data.radar_pcd import (
+from car1_data.nuscenes.radar_pcd import (
     DEVKIT_DEFAULT_FILTER,
     NO_FILTER,
     RADAR_DTYPE,

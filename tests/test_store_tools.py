@@ -21,7 +21,7 @@ SAMPLES_PER_SHARD = 2  # two shards per array, so a corrupt shard is told apart 
 
 @pytest.fixture(scope="module")
 def small_store(real_dataroot, tmp_path_factory) -> Path:
-    from car1_data.prepare import PrepareOptions, prepare
+    from car1_data.store.prepare import PrepareOptions, prepare
 
     out = tmp_path_factory.mktemp("store_tools")
     (summary,) = prepare(PrepareOptions(dataroot=str(real_dataroot), version=REAL_VERSION, split="val", out=str(out),
@@ -65,7 +65,7 @@ def flip_byte(file: Path, at: int = 10) -> None:
 def test_reader_equals_zarr_python_on_every_array(small_store):
     import zarr
 
-    from car1_data.store import ArrayReader
+    from car1_data.store.layout import ArrayReader
 
     group = zarr.open_group(str(small_store), mode="r")
     names = array_names(small_store)
@@ -84,7 +84,7 @@ def test_reader_equals_zarr_python_on_every_array(small_store):
 
 def test_reader_checks_crc_and_a_missing_file_is_damage(small_store, tmp_path):
     from car1_data.errors import Car1InputError
-    from car1_data.store import ArrayReader, StoreTables
+    from car1_data.store.layout import ArrayReader, StoreTables
 
     store = copy_store(small_store, tmp_path)
     flip_byte(store / "radar" / "points" / "c" / "0" / "0" / "0")  # per-sample shard: sample 0's chunk
@@ -110,7 +110,7 @@ def test_reader_falls_back_to_zarr_python_on_a_layout_it_does_not_know(small_sto
     import zarr
     from zarr.codecs import Crc32cCodec, ShardingCodec, ZstdCodec
 
-    from car1_data import store as store_module
+    from car1_data.store import layout as store_module
 
     values = np.arange(6 * 3, dtype=np.int16).reshape(6, 3)
     if variant == "layout_check_fails":  # prepare's own layout, with the check simulating a zarr it does not know
@@ -144,7 +144,7 @@ def test_xarray_opens_each_group_with_named_dims_and_units(small_store):
     import xarray as xr
     import zarr
 
-    from car1_data.store import read_car1_attrs, store_arrays
+    from car1_data.store.layout import read_car1_attrs, store_arrays
 
     meta = read_car1_attrs(small_store)
     specs = {s.name: s for s in store_arrays(meta["radar"]["capacity"], meta["boxes"]["capacity"], meta["jpeg_capacity"])}
@@ -192,7 +192,7 @@ def test_a_store_of_the_old_schema_is_one_line_exit_2(small_store, tmp_path):
     import zarr
 
     from car1_data.errors import Car1InputError
-    from car1_data.store import StoreTables
+    from car1_data.store.layout import StoreTables
 
     store = copy_store(small_store, tmp_path)
     group = zarr.open_group(str(store), mode="r+")
@@ -335,7 +335,7 @@ def test_show_writes_a_png_with_vehicle_cells_where_the_mask_says(small_store, t
 
     import zarr
 
-    from car1_data.visualize import FIGURE_DPI, FIGURE_SIZE_INCHES, VEHICLE_RGB, bev_pixel, read_sample, render_sample
+    from car1_data.training.visualize import FIGURE_DPI, FIGURE_SIZE_INCHES, VEHICLE_RGB, bev_pixel, read_sample, render_sample
 
     index = 0
     out = tmp_path / "sample.png"

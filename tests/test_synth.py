@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from car1_data.conventions import CAMERA_ORDER, RADAR_ORDER, compose, invert, transform_from_record, transform_points
-from car1_data.radar_pcd import DEVKIT_DEFAULT_FILTER, radar_keep_mask, read_radar_pcd
+from car1_data.nuscenes.radar_pcd import DEVKIT_DEFAULT_FILTER, radar_keep_mask, read_radar_pcd
 from car1_data.synth import COMPLETE_MARKER, SynthConfig, generate_world
 from tests.conftest import HAS_DEVKIT
 
@@ -303,7 +303,7 @@ def test_world_has_low_visibility_vehicles_and_radar_on_vehicles(synth_nusc):
 
 
 def test_splits_json_holds_out_val_scenes(synth_world):
-    from car1_data.nuscenes_index import resolve_split
+    from car1_data.nuscenes.index import resolve_split
 
     splits = json.loads((synth_world.dataroot / synth_world.version / "splits.json").read_text())
     names = [s["name"] for s in json.loads((synth_world.dataroot / synth_world.version / "scene.json").read_text())]

@@ -320,7 +320,7 @@ def test_resume_on_two_nodes_keeps_the_global_sample_order(cache, tmp_path, one_
     epoch), 2 consecutive positions per step, whoever runs it."""
     from torch.utils.data import DistributedSampler
 
-    from car1_data.dataset import Car1Dataset
+    from car1_data.training.dataset import Car1Dataset
 
     dataset = Car1Dataset(cache / "train.zarr", sample_indices=range(4))
     expected = {}

@@ -16,7 +16,7 @@ import numpy as np
 
 from car1_data.conventions import CAMERA_ORDER, RADAR_ORDER, REF_CHANNEL, rotation_from_euler, rotation_to_quaternion
 from car1_data.errors import Car1InputError
-from car1_data.radar_pcd import write_radar_pcd
+from car1_data.nuscenes.radar_pcd import write_radar_pcd
 from car1_data.synth import catalog, lidar, radar, render, tables
 from car1_data.synth import world as W
 from car1_data.synth.rig import CAMERA_OFFSETS_MS, RADAR_PERIOD_US, SAMPLE_PERIOD_US, make_rig

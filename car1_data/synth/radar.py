@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from car1_data.conventions import RADAR_MAX_POINTS_PER_SWEEP, invert
-from car1_data.radar_pcd import RADAR_DTYPE
+from car1_data.nuscenes.radar_pcd import RADAR_DTYPE
 from car1_data.synth import catalog
 from car1_data.synth import world as W
 from car1_data.synth.render import object_corners

@@ -25,8 +25,8 @@ from car1_data.conventions import (
     transform_points,
 )
 from car1_data.errors import Car1InputError
-from car1_data.images import decode_jpeg
-from car1_data.store import decode_token, open_store
+from car1_data.nuscenes.images import decode_jpeg
+from car1_data.store.layout import decode_token, open_store
 
 # Colours (RGB in 0..1). The vehicle colour is what a test looks for in the PNG.
 BACKGROUND_RGB = (1.0, 1.0, 1.0)

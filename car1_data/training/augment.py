@@ -2,7 +2,7 @@
 
 Image augmentation (per camera): one 3x3 pixel transform ``A`` from the *stored* image's
 pixels to the network input's pixels (pixel centres at integer coordinates, as in
-``car1_data.images``). It composes, right to left:
+``car1_data.nuscenes.images``). It composes, right to left:
 
     stored -> original 1600x900 -> resized by s -> cropped -> flipped -> rotated about the crop centre
 
@@ -37,7 +37,7 @@ from car1_data.conventions import (
     BevGrid,
 )
 from car1_data.errors import Car1InputError
-from car1_data.images import SIMD_EIGHTHS, covering_eighths, resize_matrix, scale_matrix
+from car1_data.nuscenes.images import SIMD_EIGHTHS, covering_eighths, resize_matrix, scale_matrix
 from car1_data.labels import rasterise_vehicle_labels
 
 # --------------------------------------------------------------------------- configuration

@@ -2,7 +2,7 @@
 
 Memory: everything small (tokens, calibration, counts, box footprints, visibility, vehicle
 flags) is read once, when the dataset is made, into a few flat numpy arrays
-(``car1_data.store.StoreTables``): no per-sample Python objects, so forked DataLoader workers
+(``car1_data.store.layout.StoreTables``): no per-sample Python objects, so forked DataLoader workers
 share those pages and never copy them (refcount writes touch only the few array headers). The
 store's readers are made lazily in each process (nothing opened before a fork is reused).
 
@@ -25,7 +25,7 @@ import numpy as np
 import simplejpeg
 from torch.utils.data import Dataset
 
-from car1_data.augment import (
+from car1_data.training.augment import (
     BevAugConfig,
     ImageAugConfig,
     ImageAugParams,
@@ -46,12 +46,12 @@ from car1_data.augment import (
 )
 from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, RADAR_POINT_COLUMNS, BevGrid
 from car1_data.errors import Car1InputError
-from car1_data.images import dct_scaled_size, scale_matrix
+from car1_data.nuscenes.images import dct_scaled_size, scale_matrix
 from car1_data.labels import (LabelProtocol, cover_from_visibility_map, protocol_boxes, protocol_by_name, protocol_cover,
                               protocol_labels)
-from car1_data.radar_accumulate import encode_radar_features
-from car1_data.radar_pcd import RadarFilter, radar_filter_by_name, radar_keep_mask
-from car1_data.store import ProcessReaders, StoreTables, read_car1_attrs
+from car1_data.nuscenes.radar_accumulate import encode_radar_features
+from car1_data.nuscenes.radar_pcd import RadarFilter, radar_filter_by_name, radar_keep_mask
+from car1_data.store.layout import ProcessReaders, StoreTables, read_car1_attrs
 
 LABEL_GRIDS: tuple[BevGrid, ...] = (GRID_200, GRID_256)
 # "float32": ImageNet-normalised RGB, ready for the network; "uint8": RGB 0..255, 4x fewer
@@ -74,7 +74,7 @@ class Car1Dataset(Dataset):
     (RGB 0..255; the network normalises it on its device: what the trainer uses on the CPU).
     ``warp_images=False`` leaves the image warp to the training device: samples carry
     ``stored_images`` (6, h, w, 3) uint8 RGB, the decoded stored JPEGs, instead of ``images``,
-    and ``car1_data.device_images.finish_images`` warps them with ``image_transform`` there
+    and ``car1_data.training.device_images.finish_images`` warps them with ``image_transform`` there
     (what the trainer does on a GPU: the decode is then the loader's only image work).
 
     An index is a position (int) or an ``(epoch, position)`` pair; the loader's sampler sends

@@ -32,7 +32,7 @@ from car1_data.conventions import (
     yaw_of_rotation,
 )
 from car1_data.errors import Car1InputError
-from car1_data.nuscenes_tables import (  # noqa: F401  (check_dataroot, NUSCENES_TABLES: part of this module's API)
+from car1_data.nuscenes.tables import (  # noqa: F401  (check_dataroot, NUSCENES_TABLES: part of this module's API)
     NO_ROW,
     NUSCENES_TABLES,
     SPLITS_FILE,

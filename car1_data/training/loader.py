@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch.utils.data import BatchSampler, DataLoader, DistributedSampler, Sampler, default_collate
 
-from car1_data.dataset import LABEL_GRIDS, Car1Dataset
+from car1_data.training.dataset import LABEL_GRIDS, Car1Dataset
 from car1_data.errors import Car1InputError
 
 BATCH_KEYS_STACKED = ("intrinsics", "image_transform", "cam_to_ref", "bev_transform") + tuple(

@@ -34,7 +34,7 @@ import numpy as np
 from tqdm import tqdm
 
 from car1_data import __version__
-from car1_data.cpus import usable_cpus
+from car1_data.store.cpus import usable_cpus
 from car1_data.conventions import (
     CAMERA_ORDER,
     IMAGE_HEIGHT,
@@ -49,13 +49,13 @@ from car1_data.conventions import (
     radar_capacity,
 )
 from car1_data.errors import Car1InputError
-from car1_data.images import IMAGE_FORMATS, stored_image_scale, stored_image_size, stored_jpeg
+from car1_data.nuscenes.images import IMAGE_FORMATS, stored_image_scale, stored_image_size, stored_jpeg
 from car1_data.labels import box_footprints, rasterise_vehicle_labels, vehicle_mask
-from car1_data.nuscenes_index import NuScenesIndex, SampleInfo, build_index
-from car1_data.nuscenes_tables import load_tables
-from car1_data.radar_accumulate import MissingSweepError, accumulate_radar
-from car1_data.radar_pcd import RadarPcdError
-from car1_data.store import (
+from car1_data.nuscenes.index import NuScenesIndex, SampleInfo, build_index
+from car1_data.nuscenes.tables import load_tables
+from car1_data.nuscenes.radar_accumulate import MissingSweepError, accumulate_radar
+from car1_data.nuscenes.radar_pcd import RadarPcdError
+from car1_data.store.layout import (
     GRIDS_STORED,
     SCHEMA_VERSION,
     ArrayReader,

@@ -358,7 +358,7 @@ def load_tables(dataroot: str | Path, version: str) -> NuScenesTables:
 def official_splits() -> dict[str, list[str]]:
     """The official nuScenes split scene lists (train, val, test, mini_train, mini_val,
     train_detect, train_track), kept as data (nuscenes_splits.json)."""
-    text = resources.files("car1_data").joinpath("nuscenes_splits.json").read_text()
+    text = resources.files("car1_data.nuscenes").joinpath("splits.json").read_text()
     return {name: list(scenes) for name, scenes in json.loads(text)["splits"].items()}
 
 

@@ -25,8 +25,8 @@ from car1_data.conventions import (
     transform_points,
 )
 from car1_data.errors import Car1InputError
-from car1_data.nuscenes_index import RadarSweep
-from car1_data.radar_pcd import RadarPcdError, read_radar_pcd
+from car1_data.nuscenes.index import RadarSweep
+from car1_data.nuscenes.radar_pcd import RadarPcdError, read_radar_pcd
 
 COLUMN = {name: k for k, name in enumerate(RADAR_POINT_COLUMNS)}
 

@@ -1,0 +1,1 @@
+"""nuScenes tables, the plain-data index, radar PCD files, sweep accumulation, camera images."""

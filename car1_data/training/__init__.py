@@ -1,0 +1,1 @@
+"""What training reads: the dataset, loader, augmentation, device-side images, pictures."""
