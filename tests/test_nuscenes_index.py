@@ -26,26 +26,27 @@ from tests.devkit_index import devkit_index, devkit_splits, index_differences
 
 
 @pytest.fixture(scope="module")
-def real_index(real_dataroot, real_nusc):
-    return build_index(real_dataroot, REAL_VERSION, "val", radar_sweeps=7, progress=False)
+def source_index(source):
+    return build_index(source.dataroot, source.version, source.split, radar_sweeps=7, progress=False)
 
 
-def test_index_covers_the_split_in_time_order(real_index):
-    assert len(real_index) == 81
-    assert [s.name for s in real_index.scenes] == ["scene-0523", "scene-0916"] or len(real_index.scenes) == 2
+def test_index_covers_the_split_in_time_order(source, source_index):
+    index = source_index
+    assert len(index) == sum(source.samples_per_scene)
+    assert [s.name for s in index.scenes] == list(source.scenes)
     per_scene = {}
-    for s in real_index.samples:
+    for s in index.samples:
         per_scene.setdefault(s.scene_name, []).append(s.timestamp)
-    assert sorted(len(v) for v in per_scene.values()) == [40, 41]
+    assert [len(per_scene[name]) for name in source.scenes] == list(source.samples_per_scene)
     for stamps in per_scene.values():
         assert stamps == sorted(stamps)
-    # mini_val holds only scene-0916
-    mini_val = build_index(real_index.dataroot, REAL_VERSION, "mini_val", progress=False)
-    assert {s.scene_name for s in mini_val.samples} == {"scene-0916"} and len(mini_val) == 41
+    # mini_val (the real slice) / val (the synthetic world) holds only the last scene
+    last = build_index(source.dataroot, source.version, source.last_scene_split, progress=False)
+    assert {s.scene_name for s in last.samples} == {source.scenes[-1]} and len(last) == source.samples_per_scene[-1]
 
 
-def test_index_is_plain_data(real_index):
-    sample = real_index.samples[0]
+def test_index_is_plain_data(synth_source):
+    sample = build_index(synth_source.dataroot, synth_source.version, synth_source.split, progress=False).samples[0]
     allowed = (str, int, float, bool, np.ndarray, tuple, type(None))
 
     def walk(obj):
@@ -67,24 +68,24 @@ def test_index_is_plain_data(real_index):
     assert not modules, modules
 
 
-def test_ref_is_lidar_key_frame_ego_pose(real_index, real_nusc):
-    for sample in real_index.samples[::10]:
-        lidar = real_nusc.get("sample_data", real_nusc.get("sample", sample.token)["data"]["LIDAR_TOP"])
-        pose = real_nusc.get("ego_pose", lidar["ego_pose_token"])
+def test_ref_is_lidar_key_frame_ego_pose(source_index, source_nusc):
+    for sample in source_index.samples[::10]:
+        lidar = source_nusc.get("sample_data", source_nusc.get("sample", sample.token)["data"]["LIDAR_TOP"])
+        pose = source_nusc.get("ego_pose", lidar["ego_pose_token"])
         assert sample.timestamp == lidar["timestamp"]
         np.testing.assert_allclose(sample.ego_to_global[:3, 3], pose["translation"])
         np.testing.assert_allclose(sample.ego_to_global[:3, :3], Quaternion(pose["rotation"]).rotation_matrix, atol=1e-12)
 
 
-def test_boxes_equal_devkit_get_box_moved_into_ref(real_index, real_nusc):
+def test_boxes_equal_devkit_get_box_moved_into_ref(source, source_index, source_nusc):
     n = 0
-    for sample in real_index.samples:
-        rec = real_nusc.get("sample", sample.token)
-        pose = real_nusc.get("ego_pose", real_nusc.get("sample_data", rec["data"]["LIDAR_TOP"])["ego_pose_token"])
+    for sample in source_index.samples:
+        rec = source_nusc.get("sample", sample.token)
+        pose = source_nusc.get("ego_pose", source_nusc.get("sample_data", rec["data"]["LIDAR_TOP"])["ego_pose_token"])
         anns = sample.annotations
         assert list(anns.token) == rec["anns"]
         for k, token in enumerate(anns.token):
-            box = real_nusc.get_box(token)
+            box = source_nusc.get_box(token)
             box.translate(-np.array(pose["translation"]))
             box.rotate(Quaternion(pose["rotation"]).inverse)
             np.testing.assert_allclose(anns.center[k], box.center, atol=1e-9)
@@ -94,21 +95,22 @@ def test_boxes_equal_devkit_get_box_moved_into_ref(real_index, real_nusc):
             forward = box.orientation.rotate([1.0, 0.0, 0.0])
             assert abs(np.angle(np.exp(1j * (anns.yaw[k] - np.arctan2(forward[1], forward[0]))))) < 1e-9
             np.testing.assert_allclose(box_corners(anns.center[k], anns.size[k], anns.rotation[k])[0], box.corners().T, atol=1e-9)
-            ann = real_nusc.get("sample_annotation", token)
+            ann = source_nusc.get("sample_annotation", token)
             assert anns.category[k] == ann["category_name"]
             assert anns.visibility[k] == int(ann["visibility_token"])
             assert anns.num_lidar_pts[k] == ann["num_lidar_pts"] and anns.num_radar_pts[k] == ann["num_radar_pts"]
             n += 1
-    assert n == 5049
+    assert n == source.annotations
 
 
-def test_boxes_project_into_real_images_where_devkit_puts_them(real_index, real_nusc):
-    """Our K and cam_to_ref against the devkit's own camera chain (get_sample_data + view_points)."""
+def test_boxes_project_into_the_images_where_devkit_puts_them(source_index, source_nusc):
+    """Our K and cam_to_ref against the devkit's own camera chain (get_sample_data + view_points),
+    on about 20 samples."""
     worst, checked = 0.0, 0
-    for sample in real_index.samples[::4]:
-        rec = real_nusc.get("sample", sample.token)
+    for sample in source_index.samples[::max(1, len(source_index) // 20)]:
+        rec = source_nusc.get("sample", sample.token)
         for cam in sample.cameras:
-            _, dev_boxes, K = real_nusc.get_sample_data(rec["data"][cam.channel], box_vis_level=BoxVisibility.ANY)
+            _, dev_boxes, K = source_nusc.get_sample_data(rec["data"][cam.channel], box_vis_level=BoxVisibility.ANY)
             np.testing.assert_allclose(cam.intrinsics, K)
             ref_to_cam = invert(cam.cam_to_ref)
             anns = sample.annotations
@@ -127,56 +129,56 @@ def test_boxes_project_into_real_images_where_devkit_puts_them(real_index, real_
     assert worst < 0.5, f"worst corner disagreement {worst:.3f} px"
 
 
-def test_camera_uses_its_own_ego_pose(real_index, real_nusc):
-    sample = real_index.samples[5]
-    rec = real_nusc.get("sample", sample.token)
+def test_camera_uses_its_own_ego_pose(source_index, source_nusc):
+    sample = source_index.samples[5]
+    rec = source_nusc.get("sample", sample.token)
     for cam in sample.cameras:
-        sd = real_nusc.get("sample_data", rec["data"][cam.channel])
+        sd = source_nusc.get("sample_data", rec["data"][cam.channel])
         assert cam.timestamp == sd["timestamp"] and cam.timestamp != sample.timestamp
         assert cam.path.endswith(sd["filename"]) and cam.width == 1600 and cam.height == 900
     assert tuple(c.channel for c in sample.cameras) == CAMERA_ORDER
 
 
-def test_radar_sweep_chains(real_index, real_nusc):
+def test_radar_sweep_chains(source_index, source_nusc):
     first_of_scene = {}
-    for sample in real_index.samples:
+    for sample in source_index.samples:
         first_of_scene.setdefault(sample.scene_name, sample)
         assert tuple(chain[0].channel for chain in sample.radars) == RADAR_ORDER
-        rec = real_nusc.get("sample", sample.token)
+        rec = source_nusc.get("sample", sample.token)
         for chain in sample.radars:
             assert 1 <= len(chain) <= 7
             assert chain[0].is_key_frame and chain[0].path.endswith(
-                real_nusc.get("sample_data", rec["data"][chain[0].channel])["filename"])
+                source_nusc.get("sample_data", rec["data"][chain[0].channel])["filename"])
             stamps = [s.timestamp for s in chain]
             assert stamps == sorted(stamps, reverse=True)
             for sweep in chain:
                 assert sweep.dt == pytest.approx((sample.timestamp - sweep.timestamp) * 1e-6, abs=1e-12)
             # a chain stops short only at the scene start
             if len(chain) < 7:
-                last = real_nusc.get("sample_data", real_nusc.get("sample", sample.token)["data"][chain[0].channel])
+                last = source_nusc.get("sample_data", source_nusc.get("sample", sample.token)["data"][chain[0].channel])
                 for _ in range(len(chain) - 1):
-                    last = real_nusc.get("sample_data", last["prev"])
+                    last = source_nusc.get("sample_data", last["prev"])
                 assert last["prev"] == ""
     # dt can be negative (a radar key frame newer than LIDAR_TOP) and spans ~6 periods
-    dts = np.array([sw.dt for s in real_index.samples for c in s.radars for sw in c])
+    dts = np.array([sw.dt for s in source_index.samples for c in s.radars for sw in c])
     assert dts.min() < 0 < dts.max() and 0.3 < dts.max() < 0.7
 
 
-def test_radar_sensor_to_ref_matches_devkit_multisweep_chain(real_index, real_nusc):
+def test_radar_sensor_to_ref_matches_devkit_multisweep_chain(source_index, source_nusc):
     """sensor_to_ref per sweep = the devkit's from_file_multisweep chain with the ref sensor
     replaced by the ego frame at t_ref."""
-    sample = real_index.samples[20]
-    rec = real_nusc.get("sample", sample.token)
-    lidar = real_nusc.get("sample_data", rec["data"]["LIDAR_TOP"])
-    ref_pose = real_nusc.get("ego_pose", lidar["ego_pose_token"])
+    sample = source_index.samples[len(source_index) // 4]  # the real slice: its 21st sample
+    rec = source_nusc.get("sample", sample.token)
+    lidar = source_nusc.get("sample_data", rec["data"]["LIDAR_TOP"])
+    ref_pose = source_nusc.get("ego_pose", lidar["ego_pose_token"])
     car_from_global = Box([0, 0, 0], [1, 1, 1], Quaternion(ref_pose["rotation"]))
     for chain in sample.radars:
         for sweep in chain:
-            sd = real_nusc.get("sample_data", rec["data"][chain[0].channel])
+            sd = source_nusc.get("sample_data", rec["data"][chain[0].channel])
             while sd["timestamp"] != sweep.timestamp:
-                sd = real_nusc.get("sample_data", sd["prev"])
-            cs = real_nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-            pose = real_nusc.get("ego_pose", sd["ego_pose_token"])
+                sd = source_nusc.get("sample_data", sd["prev"])
+            cs = source_nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+            pose = source_nusc.get("ego_pose", sd["ego_pose_token"])
             p = np.array([[10.0, -3.0, 0.5]])
             # sensor -> ego(t) -> global -> ref, with pyquaternion as the independent path
             q = Quaternion(cs["rotation"]).rotate(p[0]) + cs["translation"]
@@ -186,40 +188,44 @@ def test_radar_sensor_to_ref_matches_devkit_multisweep_chain(real_index, real_nu
     del car_from_global
 
 
-def test_limit_and_custom_splits(real_dataroot, tmp_path):
-    idx = build_index(real_dataroot, REAL_VERSION, "val", limit=3, progress=False)
+def test_limit_and_custom_splits(synth_source, tmp_path):
+    first, last = synth_source.scenes
+    idx = build_index(synth_source.dataroot, synth_source.version, synth_source.split, limit=3, progress=False)
     assert len(idx) == 3
-    root = _copy_tables(real_dataroot, tmp_path)
-    (root / REAL_VERSION / "splits.json").write_text(json.dumps({"mine": ["scene-0523"], "val": ["scene-0916"]}))
-    mine = build_index(root, REAL_VERSION, "mine", progress=False)
-    assert {s.scene_name for s in mine.samples} == {"scene-0523"} and len(mine) == 40
-    val = build_index(root, REAL_VERSION, "val", progress=False)  # custom overrides devkit's
-    assert {s.scene_name for s in val.samples} == {"scene-0916"}
-    (root / REAL_VERSION / "splits.json").write_text(json.dumps({"typo": ["scene-9999"]}))
+    root = _copy_tables(synth_source, tmp_path)
+    version = synth_source.version
+    (root / version / "splits.json").write_text(json.dumps({"mine": [first], "val": [last]}))
+    mine = build_index(root, version, "mine", progress=False)
+    assert {s.scene_name for s in mine.samples} == {first} and len(mine) == synth_source.samples_per_scene[0]
+    (root / version / "splits.json").write_text(json.dumps({"mine": [first], "train": [last]}))
+    train = build_index(root, version, "train", progress=False)  # a custom split overrides the official one
+    assert {s.scene_name for s in train.samples} == {last}
+    (root / version / "splits.json").write_text(json.dumps({"typo": ["scene-9999"]}))
     with pytest.raises(Car1InputError, match="names scenes not in"):
-        build_index(root, REAL_VERSION, "typo", progress=False)
+        build_index(root, version, "typo", progress=False)
 
 
-def _copy_tables(real_dataroot, tmp_path):
+def _copy_tables(source, tmp_path):
     root = tmp_path / "root"
-    shutil.copytree(real_dataroot / REAL_VERSION, root / REAL_VERSION)
-    shutil.copytree(real_dataroot / "maps", root / "maps")
+    shutil.copytree(source.dataroot / source.version, root / source.version)
+    shutil.copytree(source.dataroot / "maps", root / "maps")
     return root
 
 
-def test_bad_input_errors_name_the_problem(real_dataroot, tmp_path):
+def test_bad_input_errors_name_the_problem(synth_source, tmp_path):
+    dataroot, version = synth_source.dataroot, synth_source.version
     with pytest.raises(Car1InputError, match=r"--dataroot .*nowhere: folder not found"):
-        check_dataroot(tmp_path / "nowhere", REAL_VERSION)
-    with pytest.raises(Car1InputError, match=r"--version v1.0-trainval: folder .* not found; versions found there: v1.0-mini"):
-        check_dataroot(real_dataroot, "v1.0-trainval")
+        check_dataroot(tmp_path / "nowhere", version)
+    with pytest.raises(Car1InputError, match=rf"--version v1.0-test: folder .* not found; versions found there: {version}"):
+        check_dataroot(dataroot, "v1.0-test")
     with pytest.raises(Car1InputError, match="--split nonsense: no such split; choose one of: all, mini_train"):
-        build_index(real_dataroot, REAL_VERSION, "nonsense", progress=False)
-    with pytest.raises(Car1InputError, match="--split train: none of its 700 scenes"):
-        build_index(real_dataroot, REAL_VERSION, "train", progress=False)
-    root = _copy_tables(real_dataroot, tmp_path)
-    (root / REAL_VERSION / "visibility.json").unlink()
+        build_index(dataroot, version, "nonsense", progress=False)
+    with pytest.raises(Car1InputError, match="--split test: none of its 150 scenes"):
+        build_index(dataroot, version, "test", progress=False)
+    root = _copy_tables(synth_source, tmp_path)
+    (root / version / "visibility.json").unlink()
     with pytest.raises(Car1InputError, match=r"table .*visibility.json is missing"):
-        check_dataroot(root, REAL_VERSION)
+        check_dataroot(root, version)
     assert len(NUSCENES_TABLES) == 13
 
 
@@ -270,47 +276,48 @@ def test_official_splits_are_complete_and_disjoint():
         "train": 700, "val": 150, "test": 150, "mini_train": 8, "mini_val": 2, "train_detect": 350, "train_track": 350}
 
 
-def _edit_table(root, table, edit):
-    path = root / REAL_VERSION / f"{table}.json"
+def _edit_table(folder, table, edit):
+    path = folder / f"{table}.json"
     path.write_text(edit(path.read_text()))
     return path
 
 
 @pytest.mark.parametrize("damage", ["missing", "truncated", "broken_reference", "missing_field", "not_a_list"])
-def test_bad_tables_give_one_line_naming_the_file(real_dataroot, tmp_path, damage):
-    root = _copy_tables(real_dataroot, tmp_path)
+def test_bad_tables_give_one_line_naming_the_file(synth_source, tmp_path, damage):
+    root = _copy_tables(synth_source, tmp_path)
+    tables = root / synth_source.version
     if damage == "missing":
-        (root / REAL_VERSION / "ego_pose.json").unlink()
+        (tables / "ego_pose.json").unlink()
         match = r"table .*ego_pose.json is missing"
     elif damage == "truncated":
-        _edit_table(root, "sample_annotation", lambda text: text[: len(text) // 2])
+        _edit_table(tables, "sample_annotation", lambda text: text[: len(text) // 2])
         match = r".*sample_annotation.json: not valid JSON \(.*truncated.*\); re-extract the file"
     elif damage == "broken_reference":
-        records = json.loads((root / REAL_VERSION / "sample_data.json").read_text())
+        records = json.loads((tables / "sample_data.json").read_text())
         records[7]["ego_pose_token"] = "f" * 32
-        (root / REAL_VERSION / "sample_data.json").write_text(json.dumps(records))
+        (tables / "sample_data.json").write_text(json.dumps(records))
         match = r"sample_data.json: ego_pose_token of record 7 is 'f{32}', which is not in its table"
     elif damage == "missing_field":
-        records = json.loads((root / REAL_VERSION / "instance.json").read_text())
+        records = json.loads((tables / "instance.json").read_text())
         del records[3]["category_token"]
-        (root / REAL_VERSION / "instance.json").write_text(json.dumps(records))
+        (tables / "instance.json").write_text(json.dumps(records))
         match = r"instance.json: not a nuScenes instance table \(Object missing required field `category_token` - at `\$\[3\]`\)"
     else:
-        _edit_table(root, "scene", lambda text: "{}")
+        _edit_table(tables, "scene", lambda text: "{}")
         match = r"scene.json: not a nuScenes scene table"
     with pytest.raises(Car1InputError, match=match) as err:
-        build_index(root, REAL_VERSION, "val", progress=False)
+        build_index(root, synth_source.version, synth_source.split, progress=False)
     assert "\n" not in str(err.value)
 
 
-def test_bad_table_on_the_command_line_exit_2(real_dataroot, tmp_path):
+def test_bad_table_on_the_command_line_exit_2(synth_source, tmp_path):
     import subprocess
     import sys
     from pathlib import Path
 
-    root = _copy_tables(real_dataroot, tmp_path)
-    _edit_table(root, "sample", lambda text: text[:-10])
-    run = subprocess.run([sys.executable, "-m", "cli", "inspect", "--dataroot", str(root), "--version", REAL_VERSION],
+    root = _copy_tables(synth_source, tmp_path)
+    _edit_table(root / synth_source.version, "sample", lambda text: text[:-10])
+    run = subprocess.run([sys.executable, "-m", "cli", "inspect", "--dataroot", str(root), "--version", synth_source.version],
                          capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
     lines = [line for line in run.stderr.splitlines() if line.strip()]
     assert run.returncode == 2 and len(lines) == 1 and "sample.json: not valid JSON" in lines[0], run.stderr
