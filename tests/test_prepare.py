@@ -1,4 +1,5 @@
-"""car1 prepare on the real slice, against nuscenes-devkit, shapely and hand computations."""
+"""car1 prepare against nuscenes-devkit, shapely and hand computations: the comparisons on the real
+slice and the synthetic world (``source``), resume and bad input on the synthetic world."""
 from __future__ import annotations
 
 import json
@@ -23,7 +24,7 @@ from car1_data.nuscenes.images import scale_matrix
 from car1_data.store.prepare import PrepareOptions, prepare, progress_path
 from car1_data.nuscenes.radar_accumulate import encode_radar_features
 from car1_data.store.layout import decode_token, open_store, read_car1_attrs
-from tests.conftest import HAS_DEVKIT, NO_DEVKIT, REAL_VERSION
+from tests.conftest import HAS_DEVKIT, NO_DEVKIT
 
 if HAS_DEVKIT:  # the reference; without it the tests that use it skip (NO_DEVKIT)
     from nuscenes.utils.data_classes import RadarPointCloud
@@ -33,20 +34,21 @@ COL = {name: k for k, name in enumerate(RADAR_POINT_COLUMNS)}
 LIMIT = 8
 
 
-def _options(dataroot, out, **kw) -> PrepareOptions:
-    base = dict(dataroot=str(dataroot), version=REAL_VERSION, split="val", out=str(out), radar_sweeps=1,
-                limit=LIMIT, workers=1, progress=False)
+def _options(source, out, dataroot=None, **kw) -> PrepareOptions:
+    """LIMIT samples of the split that holds every scene of ``source`` (written to <split>.zarr)."""
+    base = dict(dataroot=str(dataroot or source.dataroot), version=source.version, split=source.split, out=str(out),
+                radar_sweeps=1, limit=LIMIT, workers=1, progress=False)
     base.update(kw)
     return PrepareOptions(**base)
 
 
 @pytest.fixture(scope="module")
-def stores(real_dataroot, tmp_path_factory):
+def stores(source, tmp_path_factory):
     """The same samples prepared with and without object-motion compensation."""
     out = tmp_path_factory.mktemp("prepared")
-    prepare(_options(real_dataroot, out / "omc"))
-    prepare(_options(real_dataroot, out / "raw", object_motion_compensation=False))
-    return open_store(out / "omc" / "val.zarr"), open_store(out / "raw" / "val.zarr")
+    prepare(_options(source, out / "omc"))
+    prepare(_options(source, out / "raw", object_motion_compensation=False))
+    return open_store(out / "omc" / f"{source.split}.zarr"), open_store(out / "raw" / f"{source.split}.zarr")
 
 
 @pytest.fixture(scope="module")
@@ -112,17 +114,17 @@ def _assert_positions_equal(ours: np.ndarray, xyz: np.ndarray) -> None:
     np.testing.assert_allclose(ours[:, :3], xyz, rtol=0, atol=2e-5 * max(1.0, np.abs(xyz).max(initial=0.0)))
 
 
-def test_radar_xyz_equal_devkit_multisweep_moved_into_ref(stores, real_nusc, devkit_filters_disabled):
+def test_radar_xyz_equal_devkit_multisweep_moved_into_ref(stores, source_nusc, devkit_filters_disabled):
     _, raw = stores
     checked = 0
     for s in range(LIMIT):
         token = decode_token(raw["sample/token"][s])
-        rec = real_nusc.get("sample", token)
-        pose, lidar_cs = _ref_pose(real_nusc, token)
+        rec = source_nusc.get("sample", token)
+        pose, lidar_cs = _ref_pose(source_nusc, token)
         n = int(raw["radar/count"][s])
         points = raw["radar/points"][s][:n]
         for sensor, channel in enumerate(RADAR_ORDER):
-            devkit, xyz, _ = _devkit_multisweep_in_ref(real_nusc, rec, channel, 1, lidar_cs)
+            devkit, xyz, _ = _devkit_multisweep_in_ref(source_nusc, rec, channel, 1, lidar_cs)
             ours = points[points[:, COL["sensor"]] == sensor]
             _assert_positions_equal(ours, xyz)
             np.testing.assert_array_equal(ours[:, COL["rcs"]], devkit[5].astype(np.float32))
@@ -134,21 +136,21 @@ def test_radar_xyz_equal_devkit_multisweep_moved_into_ref(stores, real_nusc, dev
     assert checked > 1000
 
 
-def test_velocities_rotated_into_ref_by_hand(stores, real_nusc):
+def test_velocities_rotated_into_ref_by_hand(stores, source_nusc):
     omc, raw = stores
     for s in (0, LIMIT - 1):
         token = decode_token(raw["sample/token"][s])
-        rec = real_nusc.get("sample", token)
-        pose, _ = _ref_pose(real_nusc, token)
+        rec = source_nusc.get("sample", token)
+        pose, _ = _ref_pose(source_nusc, token)
         n = int(raw["radar/count"][s])
         points = raw["radar/points"][s][:n]
         for sensor, channel in enumerate(RADAR_ORDER):
-            sd = real_nusc.get("sample_data", rec["data"][channel])
-            cs = real_nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-            sweep_pose = real_nusc.get("ego_pose", sd["ego_pose_token"])
+            sd = source_nusc.get("sample_data", rec["data"][channel])
+            cs = source_nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+            sweep_pose = source_nusc.get("ego_pose", sd["ego_pose_token"])
             # sensor -> ref rotation by quaternion algebra: q_ref^-1 * q_ego(t) * q_sensor
             q = Quaternion(pose["rotation"]).inverse * Quaternion(sweep_pose["rotation"]) * Quaternion(cs["rotation"])
-            raw_pc = RadarPointCloud.from_file(str(Path(real_nusc.dataroot) / sd["filename"]),
+            raw_pc = RadarPointCloud.from_file(str(Path(source_nusc.dataroot) / sd["filename"]),
                                                invalid_states=list(range(18)), dynprop_states=list(range(8)),
                                                ambig_states=list(range(5)))
             raw_pc.remove_close(1.0)
@@ -199,7 +201,7 @@ def _devkit_footprints_in_ref(nusc, token):
 
 
 @pytest.mark.parametrize("grid", [GRID_200, GRID_256], ids=["200", "256"])
-def test_masks_equal_shapely_rasterisation(stores, real_nusc, grid):
+def test_masks_equal_shapely_rasterisation(stores, source_nusc, grid):
     omc, _ = stores
     cx, cy = grid.cell_centers()
     near_edge_allowed = 0
@@ -207,7 +209,7 @@ def test_masks_equal_shapely_rasterisation(stores, real_nusc, grid):
         token = decode_token(omc["sample/token"][s])
         expect = np.zeros(grid.shape, dtype=np.uint8)
         edges = []
-        for category, visibility, corners in _devkit_footprints_in_ref(real_nusc, token):
+        for category, visibility, corners in _devkit_footprints_in_ref(source_nusc, token):
             if not category.startswith("vehicle."):
                 continue
             polygon = shapely.Polygon(corners)
@@ -226,7 +228,7 @@ def test_masks_equal_shapely_rasterisation(stores, real_nusc, grid):
     assert near_edge_allowed <= 2
 
 
-def test_box_centres_project_like_devkit_scaled_to_stored_size(stores, real_nusc):
+def test_box_centres_project_like_devkit_scaled_to_stored_size(stores, source_nusc):
     omc, _ = stores
     w, h = omc.attrs["car1"]["image_size"]
     scale = omc.attrs["car1"]["stored_image_scale"]  # exactly 5/8 (1000x563, a half row) or 1 (the files)
@@ -234,12 +236,12 @@ def test_box_centres_project_like_devkit_scaled_to_stored_size(stores, real_nusc
     checked = 0
     for s in range(0, LIMIT, 3):
         token = decode_token(omc["sample/token"][s])
-        rec = real_nusc.get("sample", token)
+        rec = source_nusc.get("sample", token)
         count = int(omc["boxes/count"][s])
         centers = omc["boxes/center"][s][:count].astype(np.float64)
         K_all, cam_to_ref = omc["camera/intrinsics"][s], omc["camera/cam_to_ref"][s]
         for c, channel in enumerate(CAMERA_ORDER):
-            _, boxes, K = real_nusc.get_sample_data(rec["data"][channel], box_vis_level=BoxVisibility.ANY)
+            _, boxes, K = source_nusc.get_sample_data(rec["data"][channel], box_vis_level=BoxVisibility.ANY)
             ref_to_cam = np.linalg.inv(cam_to_ref[c])
             for box in boxes:
                 if box.center[2] < 1.0:
@@ -252,7 +254,7 @@ def test_box_centres_project_like_devkit_scaled_to_stored_size(stores, real_nusc
                 checked += 1
         # the stored image is the original scaled: compare against an independent resize at that exact
         # scale (the top 896 rows: a whole number of stored rows at any M/8)
-        original = cv2.imread(str(Path(real_nusc.dataroot) / real_nusc.get("sample_data", rec["data"]["CAM_FRONT"])["filename"]))
+        original = cv2.imread(str(Path(source_nusc.dataroot) / source_nusc.get("sample_data", rec["data"]["CAM_FRONT"])["filename"]))
         size = int(omc["camera/jpeg_size"][s][1])
         stored = cv2.imdecode(omc["camera/jpeg"][s][1][:size], cv2.IMREAD_COLOR)
         assert stored.shape == (h, w, 3)
@@ -263,34 +265,38 @@ def test_box_centres_project_like_devkit_scaled_to_stored_size(stores, real_nusc
     assert checked > 50
 
 
-def test_labels_and_boxes_consistent(stores, real_nusc):
+def test_labels_and_boxes_consistent(stores, source_nusc):
     omc, _ = stores
     meta = omc.attrs["car1"]
     token = decode_token(omc["sample/token"][2])
-    anns = real_nusc.get("sample", token)["anns"]
+    anns = source_nusc.get("sample", token)["anns"]
     count = int(omc["boxes/count"][2])
     assert count == len(anns)
     cats = [meta["categories"][c] for c in omc["boxes/category"][2][:count]]
-    assert cats == [real_nusc.get("sample_annotation", a)["category_name"] for a in anns]
+    assert cats == [source_nusc.get("sample_annotation", a)["category_name"] for a in anns]
     assert (omc["boxes/category"][2][count:] == -1).all()
-    assert meta["scenes"][int(omc["sample/scene"][2])]["name"] == real_nusc.get("scene", real_nusc.get("sample", token)["scene_token"])["name"]
+    assert meta["scenes"][int(omc["sample/scene"][2])]["name"] == source_nusc.get("scene", source_nusc.get("sample", token)["scene_token"])["name"]
 
 
 # --------------------------------------------------------------------------- sweeps
 
 
-def test_missing_sweeps_fail_names_file_and_remedies(real_dataroot, tmp_path):
+def test_missing_sweeps_fail_names_file_and_remedies(synth_source, tmp_path):
+    """A key-frame-only dataroot (the synthetic world without its sweeps/, as the real slice is)."""
+    key_frames_only = _dataroot_copy(synth_source, tmp_path)
     with pytest.raises(Car1InputError) as err:
-        prepare(_options(real_dataroot, tmp_path, radar_sweeps=7))
+        prepare(_options(synth_source, tmp_path / "out", dataroot=key_frames_only, radar_sweeps=7))
     message = str(err.value)
     assert "sweeps/RADAR_" in message and "is missing" in message
     assert "--missing-sweeps skip" in message and "--radar-sweeps 1" in message
-    assert not (tmp_path / "val.zarr").exists()  # refused before anything was written
+    assert not (tmp_path / "out" / f"{synth_source.split}.zarr").exists()  # refused before anything was written
 
 
-def test_missing_sweeps_skip_records_sweeps_per_radar(real_dataroot, tmp_path):
-    prepare(_options(real_dataroot, tmp_path, radar_sweeps=7, missing_sweeps="skip", limit=4))
-    store = open_store(tmp_path / "val.zarr")
+def test_missing_sweeps_skip_records_sweeps_per_radar(synth_source, tmp_path):
+    key_frames_only = _dataroot_copy(synth_source, tmp_path)
+    prepare(_options(synth_source, tmp_path / "out", dataroot=key_frames_only, radar_sweeps=7, missing_sweeps="skip",
+                     limit=4))
+    store = open_store(tmp_path / "out" / f"{synth_source.split}.zarr")
     assert store["radar/points"].shape[1] == 5 * 7 * 125
     sweeps = store["radar/sweeps"][:]
     assert sweeps.shape == (4, 5) and (sweeps >= 1).all() and (sweeps <= 7).all()
@@ -327,13 +333,14 @@ def _array_names(group) -> list[str]:
     return sorted(out)
 
 
-def test_kill_9_then_resume_equals_uninterrupted(real_dataroot, tmp_path):
-    args = ["--dataroot", str(real_dataroot), "--version", REAL_VERSION, "--split", "val", "--radar-sweeps", "1",
-            "--limit", "12", "--samples-per-shard", "3", "--workers", "1"]
-    prepare(_options(real_dataroot, tmp_path / "reference", limit=12, samples_per_shard=3))  # the same, in process
+def test_kill_9_then_resume_equals_uninterrupted(synth_source, tmp_path):
+    split = synth_source.split
+    args = ["--dataroot", str(synth_source.dataroot), "--version", synth_source.version, "--split", split,
+            "--radar-sweeps", "1", "--limit", "12", "--samples-per-shard", "3", "--workers", "1"]
+    prepare(_options(synth_source, tmp_path / "reference", limit=12, samples_per_shard=3))  # the same, in process
     out = tmp_path / "killed"
     victim = _run_cli(*args, "--out", str(out), start_new_session=True)
-    progress = progress_path(out, "val")
+    progress = progress_path(out, split)
     deadline = time.time() + 120
     while time.time() < deadline and len(list(progress.glob("shard-*.json"))) < 1:
         time.sleep(0.05)
@@ -341,43 +348,44 @@ def test_kill_9_then_resume_equals_uninterrupted(real_dataroot, tmp_path):
     victim.wait()
     finished = len(list(progress.glob("shard-*.json")))
     assert 1 <= finished < 4, "the kill must land mid-run"
-    assert not read_car1_attrs(out / "val.zarr")["complete"]
+    store_name = f"{split}.zarr"
+    assert not read_car1_attrs(out / store_name)["complete"]
     with pytest.raises(Car1InputError, match="incomplete"):
-        open_store(out / "val.zarr")
+        open_store(out / store_name)
     resumed = _run_cli(*args, "--out", str(out))
     assert resumed.wait(timeout=300) == 0, resumed.stderr.read()
-    _assert_stores_equal(tmp_path / "reference" / "val.zarr", out / "val.zarr")
+    _assert_stores_equal(tmp_path / "reference" / store_name, out / store_name)
     assert not progress.exists()
     # the same options on a complete store do nothing
-    [again] = prepare(_options(real_dataroot, out, limit=12, samples_per_shard=3))
+    [again] = prepare(_options(synth_source, out, limit=12, samples_per_shard=3))
     assert again.already_complete
 
 
-def _dataroot_copy(real_dataroot: Path, tmp_path: Path) -> Path:
-    """Tables copied (they may get corrupted), sample files linked (some get replaced)."""
+def _dataroot_copy(source, tmp_path: Path) -> Path:
+    """Tables copied (they may get corrupted), sample files linked (some get replaced), no sweeps/."""
     root = tmp_path / "root"
-    shutil.copytree(real_dataroot / REAL_VERSION, root / REAL_VERSION)
-    os.symlink(real_dataroot / "maps", root / "maps")
-    for folder in (real_dataroot / "samples").iterdir():
+    shutil.copytree(source.dataroot / source.version, root / source.version)
+    os.symlink(source.dataroot / "maps", root / "maps")
+    for folder in (source.dataroot / "samples").iterdir():
         (root / "samples" / folder.name).mkdir(parents=True)
         for f in folder.iterdir():
             os.symlink(f, root / "samples" / folder.name / f.name)
     return root
 
 
-def _sample_file(real_nusc, sample_index: int, channel: str) -> str:
-    scene = next(s for s in real_nusc.scene if s["name"] == "scene-0523")
+def _sample_file(nusc, scene_name: str, sample_index: int, channel: str) -> str:
+    scene = next(s for s in nusc.scene if s["name"] == scene_name)
     token = scene["first_sample_token"]
     for _ in range(sample_index):
-        token = real_nusc.get("sample", token)["next"]
-    return token, real_nusc.get("sample_data", real_nusc.get("sample", token)["data"][channel])["filename"]
+        token = nusc.get("sample", token)["next"]
+    return token, nusc.get("sample_data", nusc.get("sample", token)["data"][channel])["filename"]
 
 
 @pytest.mark.parametrize("damage", ["missing_jpeg", "truncated_jpeg", "truncated_pcd"])
-def test_bad_sample_file_fail_then_skip(real_dataroot, real_nusc, tmp_path, damage):
-    root = _dataroot_copy(real_dataroot, tmp_path)
+def test_bad_sample_file_fail_then_skip(synth_source, synth_nusc, tmp_path, damage):
+    root = _dataroot_copy(synth_source, tmp_path)
     channel = "RADAR_FRONT_LEFT" if damage == "truncated_pcd" else "CAM_BACK"
-    token, rel = _sample_file(real_nusc, 5, channel)
+    token, rel = _sample_file(synth_nusc, synth_source.scenes[0], 5, channel)  # store row 5
     target = root / rel
     blob = target.read_bytes()
     target.unlink()
@@ -385,52 +393,54 @@ def test_bad_sample_file_fail_then_skip(real_dataroot, real_nusc, tmp_path, dama
         target.write_bytes(blob[: len(blob) // 3])
     elif damage == "truncated_pcd":
         target.write_bytes(blob[: blob.index(b"DATA binary") + 12 + 43 * 3])
-    out = tmp_path / "out"
-    opts = _options(root, out, samples_per_shard=4)
+    out, split = tmp_path / "out", synth_source.split
+    opts = _options(synth_source, out, dataroot=root, samples_per_shard=4)
     with pytest.raises(Car1InputError) as err:
         prepare(opts)
     assert f"sample {token}" in str(err.value) and Path(rel).name in str(err.value)
     assert "resumable" in str(err.value)
-    assert not read_car1_attrs(out / "val.zarr")["complete"]
+    assert not read_car1_attrs(out / f"{split}.zarr")["complete"]
     # the first shard (samples 0-3) finished and stays; skip finishes the rest
-    assert (progress_path(out, "val") / "shard-000000.json").exists()
+    assert (progress_path(out, split) / "shard-000000.json").exists()
     [summary] = prepare(PrepareOptions(**{**opts.__dict__, "on_error": "skip"}))
     assert summary.samples == LIMIT - 1 and [s["token"] for s in summary.skipped] == [token]
-    store = open_store(out / "val.zarr")
+    store = open_store(out / f"{split}.zarr")
     meta = store.attrs["car1"]
     assert meta["num_valid"] == LIMIT - 1 and meta["skipped"][0]["token"] == token
     assert store["sample/valid"][:].tolist() == [1] * 5 + [0] + [1] * (LIMIT - 6)
     assert decode_token(store["sample/token"][5]) == token
 
 
-def test_bad_input_cli_one_line_exit_2(real_dataroot, tmp_path):
-    root = _dataroot_copy(real_dataroot, tmp_path)
-    (root / REAL_VERSION / "sample_annotation.json").write_text('[{"token": ')
-    p = _run_cli("--dataroot", str(root), "--version", REAL_VERSION, "--split", "val", "--out", str(tmp_path / "o"))
+def test_bad_input_cli_one_line_exit_2(synth_source, tmp_path):
+    root, version, split = _dataroot_copy(synth_source, tmp_path), synth_source.version, synth_source.split
+    (root / version / "sample_annotation.json").write_text('[{"token": ')
+    p = _run_cli("--dataroot", str(root), "--version", version, "--split", split, "--out", str(tmp_path / "o"))
     p.wait(timeout=120)
     err = p.stderr.read()
     assert p.returncode == 2 and "sample_annotation.json: not valid JSON" in err and "Traceback" not in err
-    p = _run_cli("--dataroot", str(real_dataroot), "--version", REAL_VERSION, "--split", "val", "--out",
+    p = _run_cli("--dataroot", str(synth_source.dataroot), "--version", version, "--split", split, "--out",
                  str(tmp_path / "o"), "--on-error", "maybe")
     p.wait(timeout=120)
     assert p.returncode == 2 and "--on-error maybe" in p.stderr.read()
 
 
-def test_other_options_against_existing_store_refused(real_dataroot, tmp_path):
-    prepare(_options(real_dataroot, tmp_path, limit=2))
+def test_other_options_against_existing_store_refused(synth_source, tmp_path):
+    store_name = f"{synth_source.split}.zarr"
+    prepare(_options(synth_source, tmp_path, limit=2))
     with pytest.raises(Car1InputError, match=r"prepared with other options \(jpeg_quality: 95 there, 80 now\).*--overwrite"):
-        prepare(_options(real_dataroot, tmp_path, limit=2, jpeg_quality=80))
-    [summary] = prepare(_options(real_dataroot, tmp_path, limit=2, jpeg_quality=80, overwrite=True))
-    assert summary.samples == 2 and read_car1_attrs(tmp_path / "val.zarr")["options"]["jpeg_quality"] == 80
-    (tmp_path / "junk" / "val.zarr").mkdir(parents=True)
-    with pytest.raises(Car1InputError, match="val.zarr exists and is not a car1 store"):
-        prepare(_options(real_dataroot, tmp_path / "junk", limit=2))
+        prepare(_options(synth_source, tmp_path, limit=2, jpeg_quality=80))
+    [summary] = prepare(_options(synth_source, tmp_path, limit=2, jpeg_quality=80, overwrite=True))
+    assert summary.samples == 2 and read_car1_attrs(tmp_path / store_name)["options"]["jpeg_quality"] == 80
+    (tmp_path / "junk" / store_name).mkdir(parents=True)
+    with pytest.raises(Car1InputError, match=f"{store_name} exists and is not a car1 store"):
+        prepare(_options(synth_source, tmp_path / "junk", limit=2))
 
 
-def test_parallel_workers_equal_single_worker(real_dataroot, tmp_path):
-    prepare(_options(real_dataroot, tmp_path / "one", limit=6, samples_per_shard=2))
-    prepare(_options(real_dataroot, tmp_path / "two", limit=6, samples_per_shard=2, workers=2))
-    _assert_stores_equal(tmp_path / "one" / "val.zarr", tmp_path / "two" / "val.zarr")
+def test_parallel_workers_equal_single_worker(synth_source, tmp_path):
+    store_name = f"{synth_source.split}.zarr"
+    prepare(_options(synth_source, tmp_path / "one", limit=6, samples_per_shard=2))
+    prepare(_options(synth_source, tmp_path / "two", limit=6, samples_per_shard=2, workers=2))
+    _assert_stores_equal(tmp_path / "one" / store_name, tmp_path / "two" / store_name)
 
 
 # --------------------------------------------------------------------------- a synthetic world with sweeps
@@ -484,9 +494,9 @@ def test_seven_sweeps_equal_devkit_multisweep_with_rotated_velocities(synth_stor
     assert checked > 1000 and older > checked / 2
 
 
-def test_vehicle_categories_option(real_dataroot, tmp_path):
-    [summary] = prepare(_options(real_dataroot, tmp_path, limit=2, vehicle_categories=("vehicle.car",)))
-    store = open_store(tmp_path / "val.zarr")
+def test_vehicle_categories_option(synth_source, tmp_path):
+    [summary] = prepare(_options(synth_source, tmp_path, limit=2, vehicle_categories=("vehicle.car",)))
+    store = open_store(tmp_path / f"{synth_source.split}.zarr")
     meta = store.attrs["car1"]
     assert meta["vehicle_categories"] == ["vehicle.car"]
     cars = [meta["categories"].index("vehicle.car")]
@@ -499,4 +509,4 @@ def test_vehicle_categories_option(real_dataroot, tmp_path):
         vis, _ = rasterise_vehicle_labels(footprints, store["boxes/visibility"][s][:count], is_car, GRID_200)
         np.testing.assert_array_equal(store["bev/visibility_200"][s], vis)
     with pytest.raises(Car1InputError, match="--vehicle-categories: vehicle.spaceship not in"):
-        prepare(_options(real_dataroot, tmp_path / "x", limit=2, vehicle_categories=("vehicle.spaceship",)))
+        prepare(_options(synth_source, tmp_path / "x", limit=2, vehicle_categories=("vehicle.spaceship",)))
