@@ -1,4 +1,4 @@
-"""The dataset and loader on a store prepared from the real nuScenes slice (skipped without it):
+"""The dataset and loader on a store prepared from the synthetic world (``synth_source``):
 stored masks reproduced and permuted exactly, geometry consistent with image content,
 radar velocities rotated, seeding independent of workers, DistributedSampler, flat memory."""
 from __future__ import annotations
@@ -28,13 +28,14 @@ FEAT = {name: k for k, name in enumerate(RADAR_FEATURE_NAMES)}
 
 
 @pytest.fixture(scope="module")
-def store(real_dataroot, tmp_path_factory) -> Path:
+def store(synth_source, tmp_path_factory) -> Path:
     from car1_data.store.prepare import PrepareOptions, prepare
 
     out = tmp_path_factory.mktemp("loader_store")
-    prepare(PrepareOptions(dataroot=str(real_dataroot), version="v1.0-mini", split="val", out=str(out),
-                           radar_sweeps=1, limit=STORE_SAMPLES, workers=2, progress=False))
-    return out / "val.zarr"
+    (summary,) = prepare(PrepareOptions(dataroot=str(synth_source.dataroot), version=synth_source.version,
+                                        split=synth_source.split, out=str(out), radar_sweeps=1, limit=STORE_SAMPLES,
+                                        workers=2, progress=False))
+    return Path(summary.path)
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +67,7 @@ def test_identity_rasterisation_reproduces_stored_masks(store, group) -> None:
             seen_ignored += int((valid == 0).sum())
         sample = dataset[index]  # eval: identity M, labels read from the store
         np.testing.assert_array_equal(sample["target_200"][0], dataset.rasterise_labels(row, np.eye(4), GRID_200)[0])
-    assert seen_ignored > 0  # the slice has visibility-1 vehicles: the ignore mask is exercised
+    assert seen_ignored > 0  # the store has visibility-1 vehicles: the ignore mask is exercised
 
 
 def _quarter_turn(k: int) -> np.ndarray:
@@ -154,6 +155,9 @@ def _colour_error(dataset: Car1Dataset, group, sample: dict, index: int, cam: in
     return float(np.abs(colour_net - colour_stored).mean())
 
 
+COLOUR_TOLERANCE = 0.5  # mean |colour| difference, grey levels
+
+
 def test_projection_with_AK_and_augmented_cameras_hits_the_same_colour(store, group) -> None:
     dataset = Car1Dataset(store, augment=True, seed=11)
     flips = set()
@@ -162,14 +166,15 @@ def test_projection_with_AK_and_augmented_cameras_hits_the_same_colour(store, gr
         for cam in range(6):
             flips.add(bool(sample["image_transform"][cam, 0, 0] < 0))
             error = _colour_error(dataset, group, sample, index, cam, seed=epoch * 10 + cam)
-            assert error < 0.5, (epoch, index, cam, error)  # measured ~0.01: same bilinear sample
+            assert error < COLOUR_TOLERANCE, (epoch, index, cam, error)  # measured ~0.01: same bilinear sample
     assert flips == {True, False}  # flipped and unflipped cameras both checked
-    # the check can fail: a principal point 3 px off (a half-pixel convention slip is ~0.5 px)
+    # the check can fail: a principal point 3 px off (a half-pixel convention slip is ~0.5 px) is
+    # caught with a margin (measured 1.5-2.9 grey levels on the synthetic world's images)
     row = int(dataset.rows[0])
     K_shifted = dataset.tables.intrinsics[row, 1].copy()
     K_shifted[0, 2] += 3.0
     wrong = _colour_error(dataset, group, dataset[(0, 0)], 0, 1, seed=0, K_for_stored=K_shifted)
-    assert wrong > 3.0, wrong
+    assert wrong > 2 * COLOUR_TOLERANCE, wrong
 
 
 def test_eval_image_is_the_fixed_resize_and_crop(store, group) -> None:

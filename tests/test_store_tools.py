@@ -1,4 +1,4 @@
-"""The store as an interchange format and its tools, on a small real store: car1's one
+"""The store as an interchange format and its tools, on a small store of the synthetic world: car1's one
 reader (store.ArrayReader) against zarr-python, xarray, every array's attributes, the old
 schema refused, car1 inspect X.zarr (report, --verify) and car1 show."""
 from __future__ import annotations
@@ -13,18 +13,18 @@ import pytest
 from typer.testing import CliRunner
 
 from car1_data.conventions import GRID_200, RADAR_ORDER
-from tests.conftest import REAL_VERSION
 
 SAMPLES = 4
 SAMPLES_PER_SHARD = 2  # two shards per array, so a corrupt shard is told apart from a good one
 
 
 @pytest.fixture(scope="module")
-def small_store(real_dataroot, tmp_path_factory) -> Path:
+def small_store(synth_source, tmp_path_factory) -> Path:
     from car1_data.store.prepare import PrepareOptions, prepare
 
     out = tmp_path_factory.mktemp("store_tools")
-    (summary,) = prepare(PrepareOptions(dataroot=str(real_dataroot), version=REAL_VERSION, split="val", out=str(out),
+    (summary,) = prepare(PrepareOptions(dataroot=str(synth_source.dataroot), version=synth_source.version,
+                                        split=synth_source.split, out=str(out),
                                         limit=SAMPLES, radar_sweeps=1, samples_per_shard=SAMPLES_PER_SHARD,
                                         workers=1, progress=False))
     return Path(summary.path)
