@@ -123,8 +123,13 @@ def source(request) -> NuScenesSource:
     synthetic world (always)."""
     if request.param == "synth":
         return request.getfixturevalue("synth_source")
+    return real_source("the real-slice variant; its [synth] variant runs the same test on the synthetic world")
+
+
+def real_source(why: str) -> NuScenesSource:
+    """The real slice as a source, or a skip saying ``why`` the test needs it."""
     if not (REAL_DATAROOT / REAL_VERSION).is_dir():
-        pytest.skip(f"{NO_SLICE}: the real-slice variant; its [synth] variant runs the same test on the synthetic world")
+        pytest.skip(f"{NO_SLICE}: {why}")
     return NuScenesSource("real", REAL_DATAROOT, REAL_VERSION, "val", ("scene-0523", "scene-0916"), (40, 41), "mini_val")
 
 

@@ -122,7 +122,7 @@ def test_gpu_script_smoke_end_to_end_records_a_failing_variant_and_goes_on(train
 
 
 def test_label_protocols_script_smoke_mode(train_cache):
-    """bench_label_protocols --smoke: the areas of 4 real samples, counted again here from the
+    """bench_label_protocols --smoke: the areas of 4 samples of the cache, counted again here from the
     dataset's own targets (nothing written)."""
     import numpy as np
 

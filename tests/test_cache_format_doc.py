@@ -16,7 +16,7 @@ EXAMPLE_PATH_LITERAL = '"prepared/val.zarr"'
 
 @pytest.fixture(scope="module")
 def small_store(train_cache) -> Path:
-    """The session's cached val store (6 real samples, one scene, 1 radar sweep): read only."""
+    """The session's cached val store (6 samples of the synthetic world, one scene, 1 radar sweep): read only."""
     return train_cache / "val.zarr"
 
 

@@ -7,8 +7,6 @@ import sys
 
 import pytest
 
-from tests.conftest import REAL_VERSION
-
 
 def run_car1(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "cli", *args], capture_output=True, text=True, timeout=300)
@@ -39,11 +37,11 @@ def test_help_lists_commands_and_each_has_help():
         (["--dataroot", "/definitely/not/here"], "--dataroot /definitely/not/here: folder not found"),
         (["--version", "v9.9"], "--version v9.9: folder"),
         (["--split", "bogus"], "--split bogus: no such split"),
-        (["--split", "train"], "--split train: none of its 700 scenes"),
+        (["--split", "test"], "--split test: none of its 150 scenes"),
     ],
 )
-def test_bad_input_is_one_line_exit_2(real_dataroot, args, message):
-    base = {"--dataroot": str(real_dataroot), "--version": REAL_VERSION, "--split": "val"}
+def test_bad_input_is_one_line_exit_2(synth_source, args, message):
+    base = {"--dataroot": str(synth_source.dataroot), "--version": synth_source.version, "--split": synth_source.split}
     for flag, value in zip(args[::2], args[1::2]):
         base[flag] = value
     out = run_car1("inspect", *[x for kv in base.items() for x in kv])
@@ -53,13 +51,17 @@ def test_bad_input_is_one_line_exit_2(real_dataroot, args, message):
     assert "Traceback" not in out.stderr
 
 
-def test_inspect_reports_the_real_slice(real_dataroot):
-    out = run_car1("inspect", "--dataroot", str(real_dataroot), "--version", REAL_VERSION, "--split", "val", "--json")
+def test_inspect_reports_the_dataroot(source):
+    out = run_car1("inspect", "--dataroot", str(source.dataroot), "--version", source.version, "--split", source.split,
+                   "--json")
     assert out.returncode == 0, out.stderr
     summary = json.loads(out.stdout)
-    assert summary["samples"] == 81 and summary["annotations"] == 5049
+    assert summary["samples"] == sum(source.samples_per_scene) and summary["annotations"] == source.annotations
     assert summary["missing_camera_images"] == 0 and summary["missing_radar_key_frames"] == 0
-    assert summary["missing_radar_sweeps"] > 0 and summary["first_missing_radar_sweep"].endswith(".pcd")
+    if (source.dataroot / "sweeps").is_dir():  # the synthetic world: every sweep file is there
+        assert summary["missing_radar_sweeps"] == 0 and summary["first_missing_radar_sweep"] is None
+    else:  # the real slice: key frames only
+        assert summary["missing_radar_sweeps"] > 0 and summary["first_missing_radar_sweep"].endswith(".pcd")
 
 
 def test_train_help_says_why_bevradar_is_the_default_labels():

@@ -148,23 +148,23 @@ def test_protocol_iou_equals_a_naive_count():
     assert results["exact"]["vis40"] != results["simplebev"]["vis40"]
 
 
-def test_skip_scene_start_leaves_out_the_first_two_samples_of_every_scene(train_cache, real_nusc):
+def test_skip_scene_start_leaves_out_the_first_two_samples_of_every_scene(source_train_cache, source_nusc):
     """--skip-scene-start 2 keeps what the CaR1 authors' loader evaluates: every sample but the
-    first two of its scene (counted along the devkit's prev links), on both real scenes."""
+    first two of its scene (counted along the devkit's prev links), on both scenes of the cache."""
     from car1_data.store.layout import StoreTables
     from car1_model.evaluate import positions_after_scene_start
 
     def scene_position(token: str) -> int:
-        k, sample = 0, real_nusc.get("sample", token)
+        k, sample = 0, source_nusc.get("sample", token)
         while sample["prev"]:
-            k, sample = k + 1, real_nusc.get("sample", sample["prev"])
+            k, sample = k + 1, source_nusc.get("sample", sample["prev"])
         return k
 
     scenes = set()
-    for split in ("train", "val"):  # scene-0916 and scene-0523, 6 samples each
-        store = train_cache / f"{split}.zarr"
+    for split in ("train", "val"):  # two scenes, 6 samples each
+        store = source_train_cache / f"{split}.zarr"
         tokens = [t.decode() for t in StoreTables.read(store).tokens]
-        scenes.add(real_nusc.get("sample", tokens[0])["scene_token"])
+        scenes.add(source_nusc.get("sample", tokens[0])["scene_token"])
         kept = positions_after_scene_start(store, 2)
         assert [tokens[p] for p in kept] == [t for t in tokens if scene_position(t) >= 2]
         assert len(kept) == len(tokens) - 2 and positions_after_scene_start(store, 0) == list(range(len(tokens)))

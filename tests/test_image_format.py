@@ -25,7 +25,7 @@ from car1_data.nuscenes.images import (
     stored_image_size,
     stored_jpeg,
 )
-from tests.conftest import REAL_VERSION
+from tests.conftest import real_source
 
 W, H = 1600, 900
 SAMPLES = 3
@@ -114,21 +114,32 @@ def test_jpeg_format_equals_an_area_resize_at_the_exact_scale(tmp_path, scale):
 # --------------------------------------------------------------------------- stores of both formats
 
 
-@pytest.fixture(scope="module")
-def format_stores(real_dataroot, tmp_path_factory) -> dict[str, Path]:
+def _format_stores(source, tmp_path_factory) -> dict[str, Path]:
     from car1_data.store.prepare import PrepareOptions, prepare
 
     out = tmp_path_factory.mktemp("image_format")
     stores = {}
     for image_format in ("original", "jpeg"):
-        (summary,) = prepare(PrepareOptions(dataroot=str(real_dataroot), version=REAL_VERSION, split="val",
+        (summary,) = prepare(PrepareOptions(dataroot=str(source.dataroot), version=source.version, split=source.split,
                                             out=str(out / image_format), limit=SAMPLES, radar_sweeps=1, workers=1,
                                             progress=False, image_format=image_format))
         stores[image_format] = Path(summary.path)
     return stores
 
 
-def test_stores_hold_the_files_or_5_8_images_with_their_intrinsics(format_stores, real_nusc):
+@pytest.fixture(scope="module")
+def format_stores(source, tmp_path_factory) -> dict[str, Path]:
+    return _format_stores(source, tmp_path_factory)
+
+
+@pytest.fixture(scope="module")
+def real_format_stores(tmp_path_factory) -> dict[str, Path]:
+    source = real_source("the test needs real image texture: on the synthetic world's smoother images a one-pixel shift "
+                         "moves the pixels by less than twice what re-encoding does (measured 1.5 vs 1.1 grey levels)")
+    return _format_stores(source, tmp_path_factory)
+
+
+def test_stores_hold_the_files_or_5_8_images_with_their_intrinsics(format_stores, source_nusc):
     import zarr
 
     from car1_data.store.layout import decode_token, read_car1_attrs
@@ -140,14 +151,14 @@ def test_stores_hold_the_files_or_5_8_images_with_their_intrinsics(format_stores
         group = zarr.open_group(str(store), mode="r")
         S = scale_matrix(*meta["stored_image_scale"])
         for row in range(SAMPLES):
-            record = real_nusc.get("sample", decode_token(group["sample/token"][row]))
+            record = source_nusc.get("sample", decode_token(group["sample/token"][row]))
             for cam, channel in enumerate(CAMERA_ORDER):
-                sd = real_nusc.get("sample_data", record["data"][channel])
-                K = np.array(real_nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])["camera_intrinsic"])
+                sd = source_nusc.get("sample_data", record["data"][channel])
+                K = np.array(source_nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])["camera_intrinsic"])
                 np.testing.assert_allclose(group["camera/intrinsics"][row, cam], S @ K, rtol=1e-12)
                 blob = group["camera/jpeg"][row, cam, : group["camera/jpeg_size"][row, cam]]
                 if image_format == "original":  # the file itself, byte for byte
-                    assert blob.tobytes() == (Path(real_nusc.dataroot) / sd["filename"]).read_bytes()
+                    assert blob.tobytes() == (Path(source_nusc.dataroot) / sd["filename"]).read_bytes()
                 else:
                     assert simplejpeg.decode_jpeg_header(blob.tobytes())[:2] == (563, 1000)
 
@@ -219,7 +230,7 @@ def _params_of(dataset, epoch: int, index: int, cam: int):
     return params[cam]
 
 
-def test_network_images_agree_between_formats(format_stores):
+def test_network_images_agree_between_formats(real_format_stores):
     """Pixel statistics of the network images: the original files decoded at the smallest
     covering M/8 vs prepare's 5/8 re-encoded images, eval and train draws, the CPU warp and
     the device warp (grid_sample)."""
@@ -233,11 +244,11 @@ def test_network_images_agree_between_formats(format_stores):
     mean = torch.tensor([0.485, 0.456, 0.406]).view(3, 1, 1) * 255
     for augment in (False, True):
         images = {}
-        for fmt, store in format_stores.items():
+        for fmt, store in real_format_stores.items():
             cpu = Car1Dataset(store, augment=augment, seed=8, image_dtype="uint8")
             images[fmt, "cpu"] = np.stack([cpu[(1, i)]["images"] for i in range(2)]).astype(np.float64)
         if augment:  # the device warp of the original files, decoded at 5/8
-            device = Car1Dataset(format_stores["original"], augment=True, seed=8, warp_images=False)
+            device = Car1Dataset(real_format_stores["original"], augment=True, seed=8, warp_images=False)
             batch = finish_images(collate([device[(1, i)] for i in range(2)]), device.image_aug.final_size)
             images["original", "device"] = (batch["images"] * std + mean).numpy().astype(np.float64)
         reference = images["jpeg", "cpu"]

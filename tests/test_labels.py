@@ -211,20 +211,20 @@ def _devkit_footprints_in_ref(nusc, token):
 
 
 @pytest.mark.parametrize("name", ["simplebev", "bevradar"])
-def test_dataset_protocols_equal_independent_fillpoly_on_the_real_slice(train_cache, real_nusc, name):
+def test_dataset_protocols_equal_independent_fillpoly(source_train_cache, source_nusc, name):
     """Car1Dataset's targets under each protocol, un-augmented and under a BEV transform, equal the
     independent rasterisation of the devkit's boxes (moved by the same M here), cell for cell."""
     from car1_data.training.augment import BevAugParams, bev_transform, eval_image_augmentation
     from car1_data.training.dataset import Car1Dataset
     from car1_data.store.layout import open_store
 
-    ds = Car1Dataset(train_cache / "val.zarr", label_protocol=name, extra_label_protocols=LABEL_PROTOCOLS)
+    ds = Car1Dataset(source_train_cache / "val.zarr", label_protocol=name, extra_label_protocols=LABEL_PROTOCOLS)
     own_variant = protocol_by_name(name).train_variant
     M = bev_transform(BevAugParams(rotation=0.61, scale=1.07, flip_x=False, flip_y=True, translation=(0.3, -0.45, 0.1)))
     params = [eval_image_augmentation(ds.image_aug)] * 6
     checked = 0
     for index in range(3):
-        fp, vis, cats, pts = _devkit_footprints_in_ref(real_nusc, ds.token(index))
+        fp, vis, cats, pts = _devkit_footprints_in_ref(source_nusc, ds.token(index))
         for transform in (np.eye(4), M):
             sample = ds.load(index, transform, params)
             moved = (fp.astype(np.float64) @ transform[:2, :2].T + transform[:2, 3]) if transform is M else fp
@@ -240,8 +240,8 @@ def test_dataset_protocols_equal_independent_fillpoly_on_the_real_slice(train_ca
                     np.testing.assert_array_equal(sample[f"target_200@{name}"][0], reference["vis40"][0])
                     np.testing.assert_array_equal(sample[f"valid_200@{name}"][0], reference["vis40"][1])
                 checked += int(target.sum())
-        stored = np.asarray(open_store(train_cache / "val.zarr")["bev/visibility_200"][ds.rows[index]])
+        stored = np.asarray(open_store(source_train_cache / "val.zarr")["bev/visibility_200"][ds.rows[index]])
         exact = ds.load(index, np.eye(4), params)  # exact, un-augmented: the stored map's labels
         np.testing.assert_array_equal(exact["target_200@exact"][0], stored >= 2)
         np.testing.assert_array_equal(exact["valid_200@exact"][0], stored != 1)
-    assert checked > 500  # real vehicles were compared, not empty maps
+    assert checked > 500  # vehicles were compared, not empty maps

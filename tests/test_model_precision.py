@@ -271,8 +271,8 @@ def test_compiled_blocks_stay_within_the_recompile_limit_in_train_and_eval():
 
 
 def test_car1_train_amp_bf16_on_cpu_has_finite_losses(train_cache, tmp_path):
-    """``car1 train --amp bf16`` (in-process): two optimiser steps of tiny fusion on the real
-    slice, every logged loss part and grad norm finite, no step skipped."""
+    """``car1 train --amp bf16`` (in-process): two optimiser steps of tiny fusion on the
+    session's cache, every logged loss part and grad norm finite, no step skipped."""
     from typer.testing import CliRunner
 
     from cli.main import app
