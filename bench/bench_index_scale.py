@@ -78,26 +78,85 @@ print(json.dumps({"impl": impl, "samples": len(index), "tables_s": t1 - t0, "ind
 """
 
 
+# v1.0-trainval's row counts (the devkit prints them when it opens the version)
+TRAINVAL_ROWS = {"sample": 34_149, "sample_data": 2_631_083, "ego_pose": 2_631_083, "sample_annotation": 1_166_187,
+                 "instance": 64_386, "calibrated_sensor": 10_200, "scene": 850, "log": 68, "map": 4, "sensor": 12,
+                 "category": 23, "attribute": 8, "visibility": 4}
+SHARED_TABLES = ("attribute", "category", "sensor", "visibility")  # one copy: trainval has the slice's rows
+LOG_GROUPS = TRAINVAL_ROWS["log"] // 2  # copy k's scenes use the logs of group k mod 34: 68 logs, as trainval
+
+
+PLACEHOLDER = b'"\0\0\0\0'  # a token's first 4 hex digits, to become the copy's number (JSON text holds no NUL)
+
+
+def _template(text: bytes, token: re.Pattern = TOKEN) -> bytes:
+    """``text`` with the first 4 hex digits of every token of ``token`` replaced by PLACEHOLDER."""
+    return token.sub(PLACEHOLDER + rb"\1" + b'"', text)
+
+
+def _copy(template: bytes, k: int) -> bytes:
+    return template.replace(PLACEHOLDER, f'"{k:04x}'.encode())
+
+
+def _token_pattern(kept: set[str]) -> re.Pattern:
+    """TOKEN, but not the tokens of ``kept`` (the tables written once, and what refers to them)."""
+    return re.compile(rb'"(?!(?:' + b"|".join(t.encode() for t in sorted(kept)) + rb')")[0-9a-f]{4}([0-9a-f]{28})"')
+
+
+def _body(records: list) -> bytes:
+    """The records as the files hold them (indent 2), without the enclosing brackets."""
+    return json.dumps(records, indent=2).encode()[1:-1].strip()
+
+
+def kept_instances(instances: list[dict], samples: int) -> set[str]:
+    """The instances each copy keeps: trainval's instances per sample (64,386 / 34,149) with
+    as close to its annotations per sample (1,166,187 / 34,149) as a run of instances sorted
+    by annotation count gives; whole instances, so every kept annotation's prev / next exist."""
+    n = round(TRAINVAL_ROWS["instance"] / TRAINVAL_ROWS["sample"] * samples)
+    target = TRAINVAL_ROWS["sample_annotation"] / TRAINVAL_ROWS["sample"] * samples
+    ranked = sorted(instances, key=lambda r: (r["nbr_annotations"], r["token"]))
+    counts = [r["nbr_annotations"] for r in ranked]
+    start = min(range(len(ranked) - n + 1), key=lambda a: abs(sum(counts[a:a + n]) - target))
+    return {r["token"] for r in ranked[start:start + n]}
+
+
 def replicate_tables(source: Path, version: str, target: Path, copies: int) -> Path:
-    """A dataroot whose tables are ``copies`` copies of ``source``'s with fresh tokens."""
+    """A dataroot whose tables are ``copies`` copies of ``source``'s with fresh tokens,
+    trainval-like in every table's rows per sample: the instances of ``kept_instances`` and
+    their annotations only, 68 logs over all copies (34 groups of the slice's 2), the 2 map
+    records once (listing every log), the 4 small tables once."""
     (target / version).mkdir(parents=True, exist_ok=True)
     (target / "maps").symlink_to(source / "maps")  # the devkit opens the map masks the map table names
-    for path in sorted((source / version).glob("*.json")):
-        text = path.read_bytes()
-        if path.stem == "scene":
-            records = json.loads(text)
-        with open(target / version / path.name, "wb") as out:
+    tables = {p.stem: json.loads(p.read_bytes()) for p in sorted((source / version).glob("*.json"))}
+    keep = kept_instances(tables["instance"], len(tables["sample"]))
+    tables["instance"] = [r for r in tables["instance"] if r["token"] in keep]
+    tables["sample_annotation"] = [r for r in tables["sample_annotation"] if r["instance_token"] in keep]
+    groups = min(copies, LOG_GROUPS)
+    token = _token_pattern({r["token"] for name in SHARED_TABLES for r in tables[name]})
+    for record in tables["map"]:
+        record["log_tokens"] = [f"{j:04x}{t[4:]}" for j in range(groups) for t in record["log_tokens"]]
+    for name, records in tables.items():
+        with open(target / version / f"{name}.json", "wb") as out:
+            if name in SHARED_TABLES or name == "map":  # the map records' log tokens are the copies' already
+                out.write(b"[" + _body(records) + b"]")
+                continue
             out.write(b"[")
-            for k in range(copies):
-                prefix = f'"{k:04x}'.encode()
-                if path.stem == "scene":
-                    renamed = [{**r, "name": f"{r['name']}-copy{k:04d}"} for r in records]
-                    body = json.dumps(renamed).encode()[1:-1]
+            template = _template(_body(records), token)
+            for k in range(groups if name == "log" else copies):
+                if name == "scene":  # names unique per copy; the log of the copy's group
+                    renamed = [{**r, "name": f"{r['name']}-copy{k:04d}"} for r in json.loads(b"[" + _copy(template, k) + b"]")]
+                    for r, original in zip(renamed, records):
+                        r["log_token"] = f"{k % LOG_GROUPS:04x}{original['log_token'][4:]}"
+                    text = _body(renamed)
                 else:
-                    body = text.strip()[1:-1]
-                out.write((b"," if k else b"") + TOKEN.sub(prefix + rb"\1" + b'"', body))
+                    text = _copy(template, k)
+                out.write((b",\n" if k else b"") + text)
             out.write(b"]")
     return target
+
+
+def row_counts(root: Path) -> dict[str, int]:
+    return {p.stem: len(json.loads(p.read_bytes())) for p in sorted((root / VERSION).glob("*.json"))}
 
 
 def probe(impl: str, dataroot: Path) -> dict:

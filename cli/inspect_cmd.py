@@ -21,23 +21,17 @@ from cli.app import app
 
 def summarise_index(index: NuScenesIndex) -> dict:
     """Counts a user checks before a long prepare run: samples, boxes, files on disk."""
-    categories: Counter = Counter()
-    visibility: Counter = Counter()
-    missing_cameras = missing_key_radar = missing_sweeps = sweeps = 0
-    first_missing_sweep = None
-    for sample in index.samples:
-        anns = sample.annotations
-        categories.update(anns.category.tolist())
-        vehicles = [c.startswith(VEHICLE_CATEGORY_PREFIX) for c in anns.category]
-        visibility.update(int(v) for v, is_vehicle in zip(anns.visibility, vehicles) if is_vehicle)
-        missing_cameras += sum(not os.path.exists(c.path) for c in sample.cameras)
-        for chain in sample.radars:
-            missing_key_radar += not os.path.exists(chain[0].path)
-            for sweep in chain[1:]:
-                sweeps += 1
-                if not os.path.exists(sweep.path):
-                    missing_sweeps += 1
-                    first_missing_sweep = first_missing_sweep or sweep.path
+    columns = index.samples  # SampleColumns: counted from its columns, no SampleInfo built
+    names = columns.category_names[columns.annotation_category]
+    categories: Counter = Counter(names.tolist())
+    is_vehicle = np.array([name.startswith(VEHICLE_CATEGORY_PREFIX) for name in columns.category_names.tolist()], dtype=bool)
+    visibility: Counter = Counter(columns.annotation_visibility[is_vehicle[columns.annotation_category]].tolist())
+    missing_cameras = sum(not os.path.exists(path) for path in columns.camera_paths())
+    missing_key_radar = sum(not os.path.exists(path) for path in columns.radar_key_frame_paths())
+    older = [path for path, _ in columns.older_sweep_paths(index.radar_sweeps)]
+    sweeps = len(older)
+    missing = [path for path in older if not os.path.exists(path)]
+    missing_sweeps, first_missing_sweep = len(missing), (missing[0] if missing else None)
     vehicles_total = sum(visibility.values())
     return {
         "dataroot": index.dataroot,

@@ -22,7 +22,7 @@ from car1_data.conventions import (
     transform_from_record,
     yaw_of_rotation,
 )
-from car1_data.nuscenes.index import Annotations, CameraFrame, NuScenesIndex, RadarSweep, SampleInfo, SceneInfo
+from car1_data.nuscenes.index import Annotations, CameraFrame, NuScenesIndex, RadarSweep, SampleColumns, SampleInfo, SceneInfo
 
 
 def devkit_splits() -> dict[str, list[str]]:
@@ -111,8 +111,9 @@ def index_differences(mine, reference, path: str = "index") -> list[str]:
         for name in reference.__dataclass_fields__:
             out += index_differences(getattr(mine, name), getattr(reference, name), f"{path}.{name}")
     elif isinstance(reference, tuple):
-        if not isinstance(mine, tuple) or len(mine) != len(reference):
-            return [f"{path}: length {len(mine) if isinstance(mine, tuple) else type(mine)} != {len(reference)}"]
+        # car1's samples are SampleColumns, a sequence of SampleInfo built on access: every one is compared
+        if not isinstance(mine, (tuple, SampleColumns)) or len(mine) != len(reference):
+            return [f"{path}: length {len(mine) if isinstance(mine, (tuple, SampleColumns)) else type(mine)} != {len(reference)}"]
         for k, (a, b) in enumerate(zip(mine, reference)):
             out += index_differences(a, b, f"{path}[{k}]")
     elif isinstance(reference, np.ndarray):

@@ -16,7 +16,8 @@ from car1_data.boxes import box_corners
 from car1_data.conventions import CAMERA_ORDER, RADAR_ORDER, compose, invert, transform_points
 from car1_data.errors import Car1InputError
 from car1_data.nuscenes.index import NUSCENES_TABLES, build_index, check_dataroot
-from car1_data.nuscenes.tables import load_tables, official_splits
+from car1_data.nuscenes import tables as nuscenes_tables
+from car1_data.nuscenes.tables import NO_ROW, TokenRows, bytes_column, load_tables, official_splits
 from tests.conftest import HAS_DEVKIT, REAL_VERSION, requires_devkit
 
 if HAS_DEVKIT:  # the reference; without it the tests that use it skip (NO_DEVKIT)
@@ -255,6 +256,42 @@ def test_index_equals_devkit_field_by_field_on_the_synthetic_world(synth_world, 
         assert max(chains) == 7 and min(chains) == 1
     poses = np.array([s.ego_to_global[:3, 3] for s in index.samples])
     assert np.ptp(poses[:, 0]) + np.ptp(poses[:, 1]) > 10.0  # the ego moves
+
+
+@requires_devkit
+def test_tables_read_in_small_pieces_equal_the_devkit(real_dataroot, tmp_path, monkeypatch):
+    """The tables decoded a few hundred bytes at a time (pieces cut between records, in place)
+    give the index the devkit gives, also where a string holds the '},' a cut looks for."""
+    from nuscenes.nuscenes import NuScenes
+
+    root = _copy_tables(real_dataroot, tmp_path)
+    scenes = json.loads((root / REAL_VERSION / "scene.json").read_text())
+    scenes[0]["description"] = 'a "},{" and a }, { inside a string'
+    (root / REAL_VERSION / "scene.json").write_text(json.dumps(scenes, indent=2))
+    monkeypatch.setattr(nuscenes_tables, "CHUNK_BYTES", 997)
+    index = _assert_equals_devkit(root, REAL_VERSION, NuScenes(version=REAL_VERSION, dataroot=str(root), verbose=False), "val")
+    assert index.samples[0].scene_description == scenes[0]["description"] and len(index) == 81
+
+
+@pytest.mark.parametrize("hash_collides", [False, True])
+def test_token_rows_equal_a_dict_last_record_wins(monkeypatch, hash_collides):
+    """Token joins against a dict of the same tokens (the devkit's token map: the last record
+    of a token wins), with repeated, unequal-width and non-ASCII tokens; hash_collides forces
+    the exact join on the tokens themselves (every token one hash)."""
+    if hash_collides:
+        monkeypatch.setattr(nuscenes_tables, "_token_hash", lambda keys: np.zeros(len(keys), dtype=np.uint64))
+    rng = np.random.default_rng(0)
+    table = [f"{v:032x}" for v in rng.integers(0, 2**62, 300)] + ["short", "ümlaut-token", "a" * 40]
+    table += [table[k] for k in (3, 17, 17, 301)]  # repeated: the last row of each wins
+    queries = [table[k] for k in rng.integers(0, len(table), 500)] + ["", "short", table[17]]
+    for tokens in (table, list(dict.fromkeys(table))):  # with repeats (always the exact join) and without
+        row_of = dict(zip(tokens, range(len(tokens))))
+        rows = TokenRows(bytes_column(tokens)).rows(bytes_column(queries), "q", allow_empty=True)
+        assert rows.tolist() == [row_of.get(q, NO_ROW) for q in queries]
+    with pytest.raises(Car1InputError, match=r"q of record 1 is 'f{32}', which is not in its table"):
+        TokenRows(bytes_column(table)).rows(bytes_column([table[0], "f" * 32]), "q")
+    with pytest.raises(Car1InputError, match=r"q of record 0 is ''"):
+        TokenRows(bytes_column(table)).rows(bytes_column(["", table[0]]), "q")
 
 
 @requires_devkit

@@ -16,10 +16,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
-from tqdm import tqdm
 
 from car1_data.conventions import (
     CAMERA_ORDER,
@@ -111,6 +110,118 @@ class SampleInfo:
     annotations: Annotations
 
 
+@dataclass(frozen=True, eq=False)
+class SampleColumns(Sequence):
+    """Every sample of an index as columns, S samples: a sequence of SampleInfo, each built
+    when it is asked for (``columns[k]``, a slice gives a list). The columns are about 20 KB a
+    sample, the SampleInfo objects of every sample would be several times that; whole-split
+    questions (``camera_paths``, ``annotation_counts``, ...) read the columns directly.
+    Tokens and file names are bytes; radar sweeps beyond a chain's start have
+    ``radar_valid`` False."""
+
+    root: str
+    token: np.ndarray  # (S,) bytes
+    scene: np.ndarray  # (S,) row in scene_name / scene_description
+    scene_name: tuple[str, ...]
+    scene_description: tuple[str, ...]
+    timestamp: np.ndarray  # (S,) int64 t_ref
+    ego_to_global: np.ndarray  # (S, 4, 4)
+    global_to_ref: np.ndarray  # (S, 4, 4)
+    camera_filename: np.ndarray  # (S, cameras) bytes, relative to root
+    camera_timestamp: np.ndarray  # (S, cameras) int64
+    camera_width: np.ndarray
+    camera_height: np.ndarray
+    camera_intrinsics: np.ndarray  # (S, cameras, 3, 3)
+    camera_to_ref: np.ndarray  # (S, cameras, 4, 4)
+    radar_valid: np.ndarray  # (S, radars, sweeps) bool
+    radar_filename: np.ndarray  # (S, radars, sweeps) bytes
+    radar_timestamp: np.ndarray  # (S, radars, sweeps) int64
+    radar_is_key_frame: np.ndarray
+    radar_dt: np.ndarray  # float64 seconds
+    radar_to_ref: np.ndarray  # (S, radars, sweeps, 4, 4)
+    annotation_offsets: np.ndarray  # (S + 1,) sample k's annotations are rows offsets[k]:offsets[k+1]
+    annotation_token: np.ndarray  # (A,) bytes
+    annotation_instance_token: np.ndarray  # (A,) bytes
+    annotation_category: np.ndarray  # (A,) row in category_names
+    category_names: np.ndarray  # str
+    annotation_translation: np.ndarray  # (A, 3) global
+    annotation_size: np.ndarray
+    annotation_yaw: np.ndarray
+    annotation_rotation: np.ndarray  # (A, 3, 3) in ref
+    annotation_visibility: np.ndarray
+    annotation_num_lidar_pts: np.ndarray
+    annotation_num_radar_pts: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.token)
+
+    def __getitem__(self, key):
+        if isinstance(key, slice):
+            return [self.sample(k) for k in range(*key.indices(len(self)))]
+        k = int(key)
+        if not -len(self) <= k < len(self):
+            raise IndexError(f"sample {key} of {len(self)}")
+        return self.sample(k % len(self))
+
+    def sample(self, s: int) -> SampleInfo:
+        root = self.root
+        cameras = tuple(
+            CameraFrame(channel, f"{root}/{name.decode()}", stamp, width, height, self.camera_intrinsics[s, c], self.camera_to_ref[s, c])
+            for c, (channel, name, stamp, width, height) in enumerate(zip(
+                CAMERA_ORDER, self.camera_filename[s].tolist(), self.camera_timestamp[s].tolist(),
+                self.camera_width[s].tolist(), self.camera_height[s].tolist()))
+        )
+        valid, names, stamps = self.radar_valid[s].tolist(), self.radar_filename[s].tolist(), self.radar_timestamp[s].tolist()
+        key_frames, dts, to_ref = self.radar_is_key_frame[s].tolist(), self.radar_dt[s].tolist(), self.radar_to_ref[s]
+        radars = tuple(
+            tuple(RadarSweep(channel, f"{root}/{names[r][k].decode()}", stamps[r][k], key_frames[r][k], dts[r][k], to_ref[r, k])
+                  for k in range(len(valid[r])) if valid[r][k])
+            for r, channel in enumerate(RADAR_ORDER)
+        )
+        a, b = self.annotation_offsets[s], self.annotation_offsets[s + 1]
+        global_to_ref = self.global_to_ref[s]
+        annotations = Annotations(
+            token=_strings(self.annotation_token[a:b]),
+            instance_token=_strings(self.annotation_instance_token[a:b]),
+            category=self.category_names[self.annotation_category[a:b]],
+            # the centre per sample as one (n, 3) @ (3, 3) product: the devkit path's exact rounding
+            center=self.annotation_translation[a:b] @ global_to_ref[:3, :3].T + global_to_ref[:3, 3],
+            size=self.annotation_size[a:b], yaw=self.annotation_yaw[a:b], rotation=self.annotation_rotation[a:b],
+            visibility=self.annotation_visibility[a:b], num_lidar_pts=self.annotation_num_lidar_pts[a:b],
+            num_radar_pts=self.annotation_num_radar_pts[a:b],
+        )
+        scene = int(self.scene[s])
+        return SampleInfo(self.token[s].decode(), self.scene_name[scene], self.scene_description[scene], int(self.timestamp[s]),
+                          self.ego_to_global[s], cameras, radars, annotations)
+
+    # whole-split questions, from the columns
+    def _paths(self, filenames: np.ndarray) -> list[str]:
+        return [f"{self.root}/{name.decode()}" for name in filenames.reshape(-1).tolist()]
+
+    def camera_paths(self) -> list[str]:
+        """Every sample's camera images, sample by sample in CAMERA_ORDER."""
+        return self._paths(self.camera_filename)
+
+    def radar_key_frame_paths(self) -> list[str]:
+        return self._paths(self.radar_filename[:, :, 0])
+
+    def older_sweep_paths(self, sweeps: int) -> list[tuple[str, int]]:
+        """(path, sample) of every sweep before the key frame, up to ``sweeps`` per chain."""
+        valid = self.radar_valid[:, :, 1:sweeps]
+        samples = np.nonzero(valid)[0].tolist()
+        return list(zip(self._paths(self.radar_filename[:, :, 1:sweeps][valid]), samples))
+
+    def annotation_counts(self) -> np.ndarray:
+        return np.diff(self.annotation_offsets)
+
+    def categories_present(self) -> list[str]:
+        return sorted(self.category_names[np.unique(self.annotation_category)].tolist())
+
+
+def _strings(tokens: np.ndarray) -> np.ndarray:
+    return np.array([t.decode() for t in tokens.tolist()], dtype=str).reshape(len(tokens))
+
+
 @dataclass(frozen=True)
 class NuScenesIndex:
     dataroot: str
@@ -118,7 +229,7 @@ class NuScenesIndex:
     split: str
     radar_sweeps: int
     scenes: tuple[SceneInfo, ...]
-    samples: tuple[SampleInfo, ...]
+    samples: Sequence[SampleInfo]  # SampleColumns when car1 builds it (a tuple in tests' devkit reference)
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -165,8 +276,10 @@ def build_index(
     progress: bool = True,
     tables: NuScenesTables | None = None,
 ) -> NuScenesIndex:
-    """Index every sample of ``split`` as plain data. ``tables`` may pass tables already read
-    (prepare reads them once for several splits); otherwise they are read here."""
+    """Index every sample of ``split`` as plain data (SampleColumns: a SampleInfo is built when
+    a sample is asked for). ``tables`` may pass tables already read (prepare reads them once
+    for several splits); otherwise they are read here. ``progress`` is kept for callers: the
+    build is a few vectorised steps, with no per-sample loop to show a bar for."""
     if radar_sweeps < 1:
         raise Car1InputError(f"--radar-sweeps {radar_sweeps}: must be at least 1")
     if tables is None:
@@ -186,68 +299,47 @@ def build_index(
     missing = np.argwhere(key_data == NO_ROW)
     if len(missing):
         s, c = missing[0]
-        raise Car1InputError(f"sample {tables.sample_token[rows[s]]} (scene {tables.scene_name[row_scene[s]]}) has no "
+        raise Car1InputError(f"sample {tables.sample_token[rows[s]].decode()} (scene {tables.scene_name[row_scene[s]]}) has no "
                              f"{KEY_CHANNELS[c]} record; car1 needs all 6 cameras and 5 radars")
 
     ego_to_global = _ego_to_global(tables, tables.data_pose[key_data[:, 0]])  # (S, 4, 4): ref -> global
     global_to_ref = np.stack([invert(T) for T in ego_to_global]) if len(rows) else np.zeros((0, 4, 4))
     t_ref = tables.data_timestamp[key_data[:, 0]]
-    stamps, filenames, root_text = tables.data_timestamp, tables.data_filename, str(root)
     n_cam = len(CAMERA_ORDER)
     camera_data = key_data[:, 1:1 + n_cam]
     radar_chain = _radar_chains(tables, key_data[:, 1 + n_cam:], radar_sweeps)  # (S, 5, sweeps)
-    camera_to_ref = np.matmul(global_to_ref[:, None], _sensor_to_global(tables, camera_data))
-    radar_to_ref = np.matmul(global_to_ref[:, None, None], _sensor_to_global(tables, radar_chain))
     camera_intrinsics = tables.calibration_intrinsics[tables.data_calibration[camera_data]]
     bad = np.argwhere(np.isnan(camera_intrinsics).any(axis=(2, 3)))
     if len(bad):
         s, c = bad[0]
         raise Car1InputError(f"{root / version / 'calibrated_sensor.json'}: the {CAMERA_ORDER[c]} calibration of sample "
-                             f"{tables.sample_token[rows[s]]} has no 3x3 camera_intrinsic; re-extract the version folder")
-    annotations = _annotations_of_samples(tables, rows, global_to_ref)
-
-    # Python values gathered once (numpy scalar access per field is the loop's cost otherwise)
-    root_text, filenames = str(root), tables.data_filename
-    radar_valid = (radar_chain != NO_ROW).tolist()
+                             f"{tables.sample_token[rows[s]].decode()} has no 3x3 camera_intrinsic; re-extract the version folder")
     radar_rows = np.maximum(radar_chain, 0)
-    radar_stamps = tables.data_timestamp[radar_rows].tolist()
-    radar_key = tables.data_is_key_frame[radar_rows].tolist()
-    radar_dt = microseconds_to_seconds(t_ref[:, None, None] - tables.data_timestamp[radar_rows]).tolist()
-    radar_paths = [[[f"{root_text}/{filenames[sd]}" for sd in chain] for chain in sample] for sample in radar_rows.tolist()]
-    camera_paths = [[f"{root_text}/{filenames[sd]}" for sd in sample] for sample in camera_data.tolist()]
-    camera_stamps = tables.data_timestamp[camera_data].tolist()
-    camera_width = tables.data_width[camera_data].tolist()
-    camera_height = tables.data_height[camera_data].tolist()
-    scene_name, scene_description = tables.scene_name.tolist(), tables.scene_description.tolist()
-    sweeps_range = range(radar_sweeps)
-
-    samples = []
-    for s in tqdm(range(len(rows)), desc=f"index {split}", unit="sample", disable=not progress, dynamic_ncols=True):
-        scene = int(row_scene[s])
-        cameras = tuple(
-            CameraFrame(channel, camera_paths[s][c], camera_stamps[s][c], camera_width[s][c], camera_height[s][c],
-                        camera_intrinsics[s, c], camera_to_ref[s, c])
-            for c, channel in enumerate(CAMERA_ORDER)
-        )
-        radars = tuple(
-            tuple(
-                RadarSweep(channel, radar_paths[s][r][k], radar_stamps[s][r][k], radar_key[s][r][k], radar_dt[s][r][k],
-                           radar_to_ref[s, r, k])
-                for k in sweeps_range if radar_valid[s][r][k]
-            )
-            for r, channel in enumerate(RADAR_ORDER)
-        )
-        samples.append(SampleInfo(
-            token=tables.sample_token[rows[s]],
-            scene_name=scene_name[scene],
-            scene_description=scene_description[scene],
-            timestamp=int(t_ref[s]),
-            ego_to_global=ego_to_global[s],
-            cameras=cameras,
-            radars=radars,
-            annotations=annotations[s],
-        ))
-    return NuScenesIndex(str(root), version, split, radar_sweeps, scenes, tuple(samples))
+    samples = SampleColumns(
+        root=str(root),
+        token=tables.sample_token[rows],
+        scene=row_scene,
+        scene_name=tuple(tables.scene_name.tolist()),
+        scene_description=tuple(tables.scene_description.tolist()),
+        timestamp=t_ref,
+        ego_to_global=ego_to_global,
+        global_to_ref=global_to_ref,
+        camera_filename=tables.data_filename[camera_data],
+        camera_timestamp=tables.data_timestamp[camera_data],
+        camera_width=tables.data_width[camera_data],
+        camera_height=tables.data_height[camera_data],
+        camera_intrinsics=camera_intrinsics,
+        camera_to_ref=np.matmul(global_to_ref[:, None], _sensor_to_global(tables, camera_data)),
+        radar_valid=radar_chain != NO_ROW,
+        radar_filename=tables.data_filename[radar_rows],
+        radar_timestamp=tables.data_timestamp[radar_rows],
+        radar_is_key_frame=tables.data_is_key_frame[radar_rows],
+        radar_dt=microseconds_to_seconds(t_ref[:, None, None] - tables.data_timestamp[radar_rows]),
+        radar_to_ref=np.matmul(global_to_ref[:, None, None], _sensor_to_global(tables, radar_chain)),
+        category_names=tables.category_name,
+        **_annotations_of_samples(tables, rows, global_to_ref),
+    )
+    return NuScenesIndex(str(root), version, split, radar_sweeps, scenes, samples)
 
 
 def _scene_sample_rows(tables: NuScenesTables, scene_rows: list[int], sample_file: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -313,30 +405,27 @@ def _sensor_to_global(tables: NuScenesTables, data_rows: np.ndarray) -> np.ndarr
     return out.reshape(*data_rows.shape, 4, 4)
 
 
-def _annotations_of_samples(tables: NuScenesTables, sample_rows: np.ndarray, global_to_ref: np.ndarray) -> list[Annotations]:
-    """Each sample's annotations (the sample_annotation records of that sample in file order,
-    as the devkit's sample['anns']), moved into its ref frame."""
+def _annotations_of_samples(tables: NuScenesTables, sample_rows: np.ndarray, global_to_ref: np.ndarray) -> dict[str, np.ndarray]:
+    """The annotation columns of SampleColumns: each sample's annotations (the sample_annotation
+    records of that sample in file order, as the devkit's sample['anns']), rotations in its ref
+    frame (the centres are moved per sample, when a SampleInfo is built)."""
     order = np.argsort(tables.annotation_sample, kind="stable")
     grouped = tables.annotation_sample[order]
     starts = np.searchsorted(grouped, sample_rows, side="left")
     ends = np.searchsorted(grouped, sample_rows, side="right")
     rows = np.concatenate([order[a:b] for a, b in zip(starts.tolist(), ends.tolist())] or [np.zeros(0, np.int64)])
-    bounds = np.concatenate([[0], np.cumsum(ends - starts)]).tolist()
     of_row = np.repeat(np.arange(len(sample_rows)), ends - starts)
-    rot_ref = global_to_ref[:, :3, :3]
-    rotations = np.matmul(rot_ref[of_row], quaternions_to_rotations(tables.annotation_rotation[rows]))
-    yaw = yaw_of_rotation(rotations)
-    translation = tables.annotation_translation[rows]
-    token = np.array([tables.annotation_token[k] for k in rows.tolist()], dtype=str)
-    instance_token = np.array([tables.annotation_instance_token[k] for k in rows.tolist()], dtype=str)
-    category = tables.category_name[tables.annotation_category[rows]]
-    size = tables.annotation_size[rows]
-    visibility = tables.annotation_visibility[rows]
-    lidar, radar = tables.annotation_num_lidar_pts[rows], tables.annotation_num_radar_pts[rows]
-    out = []
-    for s, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
-        # the centre per sample as one (n, 3) @ (3, 3) product: the devkit path's exact rounding
-        out.append(Annotations(token[a:b].copy(), instance_token[a:b].copy(), category[a:b].copy(),
-                               translation[a:b] @ rot_ref[s].T + global_to_ref[s, :3, 3], size[a:b], yaw[a:b],
-                               rotations[a:b], visibility[a:b], lidar[a:b], radar[a:b]))
-    return out
+    rotations = np.matmul(global_to_ref[:, :3, :3][of_row], quaternions_to_rotations(tables.annotation_rotation[rows]))
+    return dict(
+        annotation_offsets=np.concatenate([[0], np.cumsum(ends - starts)]).astype(np.int64),
+        annotation_token=tables.annotation_token[rows],
+        annotation_instance_token=tables.annotation_instance_token[rows],
+        annotation_category=tables.annotation_category[rows],
+        annotation_translation=tables.annotation_translation[rows],
+        annotation_size=tables.annotation_size[rows],
+        annotation_yaw=yaw_of_rotation(rotations),
+        annotation_rotation=rotations,
+        annotation_visibility=tables.annotation_visibility[rows],
+        annotation_num_lidar_pts=tables.annotation_num_lidar_pts[rows],
+        annotation_num_radar_pts=tables.annotation_num_radar_pts[rows],
+    )

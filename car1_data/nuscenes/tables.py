@@ -1,10 +1,13 @@
 """The JSON tables of a nuScenes version folder, read without nuscenes-devkit, as columns.
 
-Each table is decoded with msgspec into small typed records holding only the fields car1
-uses (the other fields are skipped by the decoder, never built), turned into numpy columns at
-once and let go, so peak memory is about one table's records rather than every table's
-dicts. Token references become row indices by a sorted join (``searchsorted``): a reference to
-a token that is not in its table is a broken dataroot and gives one line naming the file,
+Each table is read in pieces of about CHUNK_BYTES (cut between records) and each piece
+decoded with msgspec into small typed records holding only the fields car1 uses (the other
+fields are skipped by the decoder, never built), turned into numpy columns at once and let
+go: peak memory is one piece's records and the columns, never a whole table of Python
+objects or its whole file. Tokens are kept as fixed-width bytes (``S32``, 32 bytes a token
+rather than a Python str of about 80), and a token reference becomes a row index by a sorted
+join on a 64-bit hash of the token, each match checked against the whole token: a reference
+to a token that is not in its table is a broken dataroot and gives one line naming the file,
 the field and the record.
 
 The joins are the devkit's (``NuScenes.__make_reverse_index__``): a sample_data record's
@@ -17,11 +20,13 @@ as in the devkit's token map.
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass
 from importlib import resources
-from itertools import chain, repeat
+from itertools import chain
 from operator import attrgetter
 from pathlib import Path
+from typing import Iterator
 
 import msgspec
 import numpy as np
@@ -117,31 +122,89 @@ class _Token(msgspec.Struct, gc=False):
     token: str
 
 
-# --------------------------------------------------------------------------- columns
+# --------------------------------------------------------------------------- token joins
+
+_HASH_MIX = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9, 0x27D4EB2F165667C5], dtype=np.uint64)
+_SORT_QUERIES_ABOVE = 1 << 17  # a join into a table larger than this sorts its queries first (cache-friendly search)
+
+
+def bytes_column(strings: list[str]) -> np.ndarray:
+    """Strings as fixed-width bytes, UTF-8 (``S32`` for nuScenes' tokens of 32 hex digits); "" is b""."""
+    try:
+        return np.array(strings, dtype="S") if strings else np.zeros(0, dtype="S32")
+    except UnicodeEncodeError:  # not ASCII
+        return np.array([t.encode() for t in strings], dtype="S")
+
+
+def _token_hash(keys: np.ndarray) -> np.ndarray:
+    """A 64-bit hash of each fixed-width token (a join key; equal tokens, equal hashes)."""
+    width = keys.dtype.itemsize
+    words = -(-width // 8)
+    padded = np.zeros((len(keys), words * 8), dtype=np.uint8)
+    padded[:, :width] = np.frombuffer(keys.tobytes(), dtype=np.uint8).reshape(len(keys), width) if len(keys) else 0
+    lanes = padded.view(np.uint64)
+    out = np.zeros(len(keys), dtype=np.uint64)
+    for k in range(words):
+        out ^= lanes[:, k] * _HASH_MIX[k % 4]
+        out = (out << np.uint64(29)) | (out >> np.uint64(35))
+    return out
 
 
 class TokenRows:
     """Token -> row of one table (the last record with that token wins, as in the devkit)."""
 
-    def __init__(self, tokens: list[str]) -> None:
-        self.row_of = dict(zip(tokens, range(len(tokens))))
+    def __init__(self, tokens: np.ndarray) -> None:
+        self.tokens = tokens
+        hashes = _token_hash(tokens)
+        order = np.argsort(hashes, kind="stable")
+        self.sorted_hash = hashes[order]
+        if len(order) > 1 and (self.sorted_hash[1:] == self.sorted_hash[:-1]).any():
+            # a token twice (or two tokens with one hash): join on the tokens themselves, the last of each run
+            order = np.argsort(tokens, kind="stable")
+            last = np.append(tokens[order][1:] != tokens[order][:-1], True)
+            order = order[last]
+            self.sorted_hash = None
+        self.order = order
 
-    def rows(self, queries: list[str], where: str, allow_empty: bool = False) -> np.ndarray:
-        """Row of each query token; ``where`` names the referring file and field for the
-        error. Empty tokens give NO_ROW where allowed (prev / next at a chain's end)."""
-        out = np.fromiter(map(self.row_of.get, queries, repeat(NO_ROW)), dtype=np.int64, count=len(queries))
+    def rows(self, queries: np.ndarray, where: str, allow_empty: bool = False) -> np.ndarray:
+        """Row of each query token (``bytes_column``); ``where`` names the referring file and
+        field for the error. Empty tokens give NO_ROW where allowed (prev / next at a chain's end)."""
+        n = len(queries)
+        if n == len(self.tokens) and self.sorted_hash is not None and np.array_equal(queries, self.tokens):
+            return np.arange(n, dtype=np.int64)  # the table's own order (ego_pose_token of sample_data)
+        out = np.full(n, NO_ROW, dtype=np.int64)
+        if len(self.order) and n:
+            if self.sorted_hash is None:
+                keys, search = self.tokens[self.order], queries
+            else:
+                keys, search = self.sorted_hash, _token_hash(queries)
+            by_query = np.argsort(search) if len(keys) > _SORT_QUERIES_ABOVE else None
+            where_sorted = np.searchsorted(keys, search if by_query is None else search[by_query])
+            found = np.minimum(where_sorted, len(keys) - 1)
+            rows = self.order[found]
+            if by_query is not None:
+                out[by_query] = rows
+            else:
+                out[:] = rows
+            out[self.tokens[np.maximum(out, 0)] != queries] = NO_ROW  # the whole token, not only its hash
         bad = np.flatnonzero(out == NO_ROW)
-        if len(bad) and not (allow_empty and all(queries[k] == "" for k in bad.tolist())):
-            first = next(k for k in bad.tolist() if not (allow_empty and queries[k] == ""))
-            raise Car1InputError(f"{where} of record {first} is {queries[first]!r}, which is not in its table; "
-                                 f"the tables are inconsistent: re-extract the version folder")
+        if len(bad) and allow_empty:
+            bad = bad[queries[bad] != b""]
+        if len(bad):
+            first = int(bad[0])
+            raise Car1InputError(f"{where} of record {first} is {queries[first].decode(errors='replace')!r}, which is not in "
+                                 f"its table; the tables are inconsistent: re-extract the version folder")
         return out
+
+
+# --------------------------------------------------------------------------- columns
 
 
 @dataclass(frozen=True)
 class NuScenesTables:
     """The columns of one version folder that car1's index needs. Row indices refer to the
-    row order of the named table's file; NO_ROW (-1) is an empty reference."""
+    row order of the named table's file; NO_ROW (-1) is an empty reference. Tokens and file
+    names are fixed-width bytes (``bytes_column``)."""
 
     dataroot: str
     version: str
@@ -153,7 +216,7 @@ class NuScenesTables:
     scene_num_samples: np.ndarray
     scene_first_sample: np.ndarray  # row in sample
     # sample
-    sample_token: list[str]
+    sample_token: np.ndarray  # bytes
     sample_next: np.ndarray  # row in sample or NO_ROW
     # sample_data
     data_sample: np.ndarray  # row in sample
@@ -162,7 +225,7 @@ class NuScenesTables:
     data_channel: np.ndarray  # row in sensor
     data_timestamp: np.ndarray  # int64 microseconds
     data_is_key_frame: np.ndarray  # bool
-    data_filename: list[str]  # strings as lists: the decoded records' own str objects, no copies
+    data_filename: np.ndarray  # bytes (UTF-8), relative to the dataroot
     data_prev: np.ndarray  # row in sample_data or NO_ROW
     data_width: np.ndarray
     data_height: np.ndarray
@@ -175,9 +238,9 @@ class NuScenesTables:
     calibration_sensor: np.ndarray  # row in sensor
     sensor_channel: np.ndarray  # str
     # sample_annotation
-    annotation_token: list[str]
+    annotation_token: np.ndarray  # bytes
     annotation_sample: np.ndarray  # row in sample
-    annotation_instance_token: list[str]
+    annotation_instance_token: np.ndarray  # bytes
     annotation_category: np.ndarray  # row in category (via instance)
     annotation_translation: np.ndarray
     annotation_size: np.ndarray
@@ -209,13 +272,86 @@ def check_dataroot(dataroot: str | Path, version: str) -> Path:
     return root
 
 
+CHUNK_BYTES = 64 << 20  # a table is decoded this much JSON at a time
+_LEADING_SPACE = re.compile(rb"\s*")
+
+
 def _decode(path: Path, record_type: type) -> list:
+    """The whole file at once; its errors name the file (and msgspec's place in it)."""
     try:
         return msgspec.json.decode(path.read_bytes(), type=list[record_type])
     except msgspec.ValidationError as err:
         raise Car1InputError(f"{path}: not a nuScenes {path.stem} table ({err}); re-extract the file") from None
     except msgspec.DecodeError as err:
         raise Car1InputError(f"{path}: not valid JSON ({err}); re-extract the file") from None
+
+
+def _decode_pieces(path: Path, record_type: type, chunk_bytes: int | None = None) -> Iterator[list]:
+    """The records of a table file, a piece of about ``chunk_bytes`` of JSON at a time, so
+    neither the whole file nor all its records are held at once. A piece ends after a ``},``
+    and is decoded in place (its first byte, the ``[`` or ``,`` before it, made a ``[`` and the
+    ``,`` after it a ``]``); a piece that decodes is whole records (a cut inside a string or
+    a nested object leaves text that is not valid JSON). A piece that does not decode is
+    decoded again together with the rest of the file; if that fails too, the file is broken
+    and the whole file's decode gives the error (which names the record)."""
+    decoder = msgspec.json.Decoder(list[record_type])
+    chunk_bytes = chunk_bytes or CHUNK_BYTES
+    with open(path, "rb") as f:
+        buffer = bytearray(f.read(chunk_bytes))
+        start = _LEADING_SPACE.match(buffer).end()
+        if buffer[start:start + 1] != b"[":
+            yield _decode(path, record_type)
+            return
+        while True:
+            more = f.read(chunk_bytes)
+            if more:
+                del buffer[:start]  # the unread part of the last piece: less than a record
+                buffer += more
+                start = 0
+                cut = buffer.rfind(b"},")
+                if cut < 0:
+                    continue
+                end = cut + 2
+            else:
+                end = len(buffer)  # the rest, with its closing bracket
+            first = buffer[start]
+            buffer[start] = ord("[")
+            if more:
+                buffer[end - 1] = ord("]")
+            try:
+                piece = decoder.decode(memoryview(buffer)[start:end])
+            except (msgspec.DecodeError, msgspec.ValidationError):
+                buffer[start] = first
+                if more:
+                    buffer[end - 1] = ord(",")
+                yield _decode_rest(path, record_type, decoder, b"[" + bytes(buffer[start + 1:]) + f.read())
+                return
+            yield piece
+            del piece
+            if not more:
+                return
+            buffer[end - 1] = ord(",")
+            start = end - 1  # the ',' before the next record
+
+
+def _decode_rest(path: Path, record_type: type, decoder: msgspec.json.Decoder, text: bytes) -> list:
+    """A piece that did not decode, with the rest of the file: a broken file's error is the
+    whole file's decode's (it names the record)."""
+    try:
+        return decoder.decode(text)
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        _decode(path, record_type)
+        raise RuntimeError(f"{path}: decodes whole but not from a record boundary") from None
+
+
+def _columns(path: Path, record_type: type, extract) -> dict[str, np.ndarray]:
+    """``extract(records) -> {name: column}`` on each piece of the table, concatenated."""
+    parts: dict[str, list] = {}
+    for records in _decode_pieces(path, record_type):
+        for name, column in extract(records).items():
+            parts.setdefault(name, []).append(column)
+        del records
+    return {name: np.concatenate(columns) if len(columns) > 1 else columns[0] for name, columns in parts.items()}
 
 
 def read_json(path: Path):
@@ -236,6 +372,18 @@ def _column(records: list, field: str, dtype) -> np.ndarray:
     return np.fromiter(map(attrgetter(field), records), dtype=dtype, count=len(records))
 
 
+def _tokens(records: list, field: str) -> np.ndarray:
+    """A str field of every record (tokens, file names) as fixed-width bytes."""
+    return bytes_column(list(map(attrgetter(field), records)))
+
+
+def _visibility(records: list, where: str) -> np.ndarray:
+    try:
+        return np.array([int(v) if v else 0 for v in map(attrgetter("visibility_token"), records)], dtype=np.int8)
+    except ValueError:
+        raise Car1InputError(f"{where} a visibility_token is not a number 1..4; re-extract the file") from None
+
+
 def load_tables(dataroot: str | Path, version: str) -> NuScenesTables:
     """Read the tables car1 needs from ``<dataroot>/<version>/`` (all 13 must exist)."""
     root = check_dataroot(dataroot, version)
@@ -245,16 +393,17 @@ def load_tables(dataroot: str | Path, version: str) -> NuScenesTables:
         return folder / f"{table}.json"
 
     for table in ("attribute", "map", "visibility"):  # unused by the index, but a broken file is a broken dataroot
-        _decode(path(table), _Token)
+        for _ in _decode_pieces(path(table), _Token):
+            pass
 
     sensors = _decode(path("sensor"), _Sensor)
-    sensor_tokens = TokenRows([r.token for r in sensors])
+    sensor_tokens = TokenRows(_tokens(sensors, "token"))
     sensor_channel = np.array([r.channel for r in sensors], dtype=str)
     del sensors
 
     calibrations = _decode(path("calibrated_sensor"), _Calibration)
-    calibration_tokens = TokenRows([r.token for r in calibrations])
-    calibration_sensor = sensor_tokens.rows([r.sensor_token for r in calibrations], f"{path('calibrated_sensor')}: sensor_token")
+    calibration_tokens = TokenRows(_tokens(calibrations, "token"))
+    calibration_sensor = sensor_tokens.rows(_tokens(calibrations, "sensor_token"), f"{path('calibrated_sensor')}: sensor_token")
     intrinsics = np.full((len(calibrations), 3, 3), np.nan)
     for row, record in enumerate(calibrations):
         if record.camera_intrinsic:
@@ -263,26 +412,24 @@ def load_tables(dataroot: str | Path, version: str) -> NuScenesTables:
     calibration_rotation = _floats(calibrations, "rotation", 4)
     del calibrations
 
-    poses = _decode(path("ego_pose"), _Pose)
-    pose_tokens = TokenRows(list(map(attrgetter("token"), poses)))
-    pose_translation = _floats(poses, "translation", 3)
-    pose_rotation = _floats(poses, "rotation", 4)
-    del poses
+    poses = _columns(path("ego_pose"), _Pose, lambda records: dict(
+        token=_tokens(records, "token"), translation=_floats(records, "translation", 3), rotation=_floats(records, "rotation", 4)))
+    pose_tokens = TokenRows(poses.pop("token"))
 
     logs = _decode(path("log"), _Log)
-    log_tokens = TokenRows([r.token for r in logs])
+    log_tokens = TokenRows(_tokens(logs, "token"))
     log_location = np.array([r.location for r in logs], dtype=str)
     del logs
 
     samples = _decode(path("sample"), _Sample)
-    sample_token = [r.token for r in samples]
+    sample_token = _tokens(samples, "token")
     sample_tokens = TokenRows(sample_token)
-    sample_next = sample_tokens.rows([r.next for r in samples], f"{path('sample')}: next", allow_empty=True)
+    sample_next = sample_tokens.rows(_tokens(samples, "next"), f"{path('sample')}: next", allow_empty=True)
     del samples
 
     scenes = _decode(path("scene"), _Scene)
-    scene_log = log_tokens.rows([r.log_token for r in scenes], f"{path('scene')}: log_token")
-    scene_first = sample_tokens.rows([r.first_sample_token for r in scenes], f"{path('scene')}: first_sample_token")
+    scene_log = log_tokens.rows(_tokens(scenes, "log_token"), f"{path('scene')}: log_token")
+    scene_first = sample_tokens.rows(_tokens(scenes, "first_sample_token"), f"{path('scene')}: first_sample_token")
     scene_columns = dict(
         scene_token=np.array([r.token for r in scenes], dtype=str),
         scene_name=np.array([r.name for r in scenes], dtype=str),
@@ -293,62 +440,59 @@ def load_tables(dataroot: str | Path, version: str) -> NuScenesTables:
     )
     del scenes
 
-    data = _decode(path("sample_data"), _SampleData)
+    data = _columns(path("sample_data"), _SampleData, lambda records: dict(
+        token=_tokens(records, "token"),
+        sample_token=_tokens(records, "sample_token"),
+        pose_token=_tokens(records, "ego_pose_token"),
+        calibration_token=_tokens(records, "calibrated_sensor_token"),
+        data_timestamp=_column(records, "timestamp", np.int64),
+        data_is_key_frame=_column(records, "is_key_frame", bool),
+        data_filename=_tokens(records, "filename"),
+        prev=_tokens(records, "prev"),
+        data_width=_column(records, "width", np.int32),
+        data_height=_column(records, "height", np.int32),
+    ))
     where = f"{path('sample_data')}:"
-    data_tokens = TokenRows(list(map(attrgetter("token"), data)))
-    data_calibration = calibration_tokens.rows(list(map(attrgetter("calibrated_sensor_token"), data)), f"{where} calibrated_sensor_token")
-    data_columns = dict(
-        data_sample=sample_tokens.rows(list(map(attrgetter("sample_token"), data)), f"{where} sample_token"),
-        data_pose=pose_tokens.rows(list(map(attrgetter("ego_pose_token"), data)), f"{where} ego_pose_token"),
-        data_calibration=data_calibration,
-        data_channel=calibration_sensor[data_calibration],
-        data_timestamp=_column(data, "timestamp", np.int64),
-        data_is_key_frame=_column(data, "is_key_frame", bool),
-        data_filename=list(map(attrgetter("filename"), data)),
-        data_prev=data_tokens.rows(list(map(attrgetter("prev"), data)), f"{where} prev", allow_empty=True),
-        data_width=_column(data, "width", np.int64),
-        data_height=_column(data, "height", np.int64),
-    )
-    del data, data_tokens
+    data["data_sample"] = sample_tokens.rows(data.pop("sample_token"), f"{where} sample_token")
+    data["data_pose"] = pose_tokens.rows(data.pop("pose_token"), f"{where} ego_pose_token")
+    del pose_tokens
+    data["data_calibration"] = calibration_tokens.rows(data.pop("calibration_token"), f"{where} calibrated_sensor_token")
+    data["data_channel"] = calibration_sensor[data["data_calibration"]]
+    data["data_prev"] = TokenRows(data.pop("token")).rows(data.pop("prev"), f"{where} prev", allow_empty=True)
 
     categories = _decode(path("category"), _Category)
-    category_tokens = TokenRows([r.token for r in categories])
+    category_tokens = TokenRows(_tokens(categories, "token"))
     category_name = np.array([r.name for r in categories], dtype=str)
     del categories
-    instances = _decode(path("instance"), _Instance)
-    instance_tokens = TokenRows([r.token for r in instances])
-    instance_category = category_tokens.rows([r.category_token for r in instances], f"{path('instance')}: category_token")
+    instances = _columns(path("instance"), _Instance, lambda records: dict(
+        token=_tokens(records, "token"), category=_tokens(records, "category_token")))
+    instance_tokens = TokenRows(instances["token"])
+    instance_category = category_tokens.rows(instances["category"], f"{path('instance')}: category_token")
     del instances
 
-    annotations = _decode(path("sample_annotation"), _Annotation)
     where = f"{path('sample_annotation')}:"
-    instance_token = list(map(attrgetter("instance_token"), annotations))
-    visibility = list(map(attrgetter("visibility_token"), annotations))
-    try:
-        visibility_column = np.array([int(v) if v else 0 for v in visibility], dtype=np.int8)
-    except ValueError:
-        raise Car1InputError(f"{where} a visibility_token is not a number 1..4; re-extract the file") from None
-    annotation_columns = dict(
-        annotation_token=list(map(attrgetter("token"), annotations)),
-        annotation_sample=sample_tokens.rows(list(map(attrgetter("sample_token"), annotations)), f"{where} sample_token"),
-        annotation_instance_token=instance_token,
-        annotation_category=instance_category[instance_tokens.rows(instance_token, f"{where} instance_token")],
-        annotation_translation=_floats(annotations, "translation", 3),
-        annotation_size=_floats(annotations, "size", 3),
-        annotation_rotation=_floats(annotations, "rotation", 4),
-        annotation_visibility=visibility_column,
-        annotation_num_lidar_pts=_column(annotations, "num_lidar_pts", np.int32),
-        annotation_num_radar_pts=_column(annotations, "num_radar_pts", np.int32),
-    )
-    del annotations, visibility
+    annotations = _columns(path("sample_annotation"), _Annotation, lambda records: dict(
+        annotation_token=_tokens(records, "token"),
+        sample_token=_tokens(records, "sample_token"),
+        annotation_instance_token=_tokens(records, "instance_token"),
+        annotation_translation=_floats(records, "translation", 3),
+        annotation_size=_floats(records, "size", 3),
+        annotation_rotation=_floats(records, "rotation", 4),
+        annotation_visibility=_visibility(records, where),
+        annotation_num_lidar_pts=_column(records, "num_lidar_pts", np.int32),
+        annotation_num_radar_pts=_column(records, "num_radar_pts", np.int32),
+    ))
+    annotations["annotation_sample"] = sample_tokens.rows(annotations.pop("sample_token"), f"{where} sample_token")
+    annotations["annotation_category"] = instance_category[
+        instance_tokens.rows(annotations["annotation_instance_token"], f"{where} instance_token")]
 
     return NuScenesTables(
         dataroot=str(root), version=version, **scene_columns,
-        sample_token=sample_token, sample_next=sample_next, **data_columns,
-        pose_translation=pose_translation, pose_rotation=pose_rotation,
+        sample_token=sample_token, sample_next=sample_next, **data,
+        pose_translation=poses["translation"], pose_rotation=poses["rotation"],
         calibration_translation=calibration_translation, calibration_rotation=calibration_rotation,
         calibration_intrinsics=intrinsics, calibration_sensor=calibration_sensor, sensor_channel=sensor_channel,
-        **annotation_columns, category_name=category_name,
+        **annotations, category_name=category_name,
     )
 
 

@@ -354,17 +354,19 @@ def build_layout(index: NuScenesIndex, options: PrepareOptions) -> StoreLayout:
     if options.image_format == "original":
         w, h = IMAGE_WIDTH, IMAGE_HEIGHT
         # the files themselves are stored: the capacity is the largest one (a stat per image)
-        largest = max((_file_bytes(cam.path) for s in index.samples for cam in s.cameras), default=1)
+        largest = max(map(_file_bytes, index.samples.camera_paths()), default=1)
         jpeg_capacity = -(-largest // 4096) * 4096
     else:
         w, h = stored_image_size(IMAGE_WIDTH, IMAGE_HEIGHT, options.image_scale)
         jpeg_capacity = -(-(w * h * 3 // 2) // 4096) * 4096  # half the raw size: q95 JPEGs stay far below
-    for sample in index.samples:
-        for cam in sample.cameras:
-            if (cam.width, cam.height) != (IMAGE_WIDTH, IMAGE_HEIGHT):
-                raise Car1InputError(f"sample {sample.token}: {cam.path} is {cam.width}x{cam.height}; car1 expects 1600x900 nuScenes images")
-    max_boxes = max((len(s.annotations) for s in index.samples), default=0)
-    categories = sorted({c for s in index.samples for c in s.annotations.category.tolist()})
+    columns = index.samples  # SampleColumns: whole-split questions answered from its columns
+    wrong_size = np.argwhere((columns.camera_width != IMAGE_WIDTH) | (columns.camera_height != IMAGE_HEIGHT))
+    if len(wrong_size):
+        sample = columns[int(wrong_size[0, 0])]
+        cam = sample.cameras[int(wrong_size[0, 1])]
+        raise Car1InputError(f"sample {sample.token}: {cam.path} is {cam.width}x{cam.height}; car1 expects 1600x900 nuScenes images")
+    max_boxes = int(columns.annotation_counts().max(initial=0))
+    categories = columns.categories_present()
     return StoreLayout(
         path=str(store_path(options.out, options.split)),
         progress_dir=str(progress_path(options.out, options.split)),
@@ -436,11 +438,9 @@ def _check_missing_sweeps(index: NuScenesIndex, options: PrepareOptions) -> None
     """Fail before any work when --missing-sweeps fail meets a key-frame-only dataroot."""
     if options.missing_sweeps != "fail":
         return
-    for sample in index.samples:
-        for chain in sample.radars:
-            for sweep in chain[1: options.radar_sweeps]:
-                if not os.path.exists(sweep.path):
-                    raise MissingSweepError(sweep.path, sample.token)
+    for path, sample in index.samples.older_sweep_paths(options.radar_sweeps):
+        if not os.path.exists(path):
+            raise MissingSweepError(path, index.samples[sample].token)
 
 
 def _existing_store_state(path: Path, options: PrepareOptions) -> str:
