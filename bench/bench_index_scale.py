@@ -1,16 +1,23 @@
 """Indexing a dataroot at v1.0-trainval scale: car1's own table reader against the devkit.
 
 The tables are the real slice's (../shared/nuscenes-real: 2 scenes, 81 samples, every
-sample_data and ego_pose record of its sweeps, 5,049 annotations) copied N times with fresh
-tokens (every quoted 32-hex token gets the copy's number as its first 4 hex digits; scene
-names get the copy's number), so rows per sample are real ones: sample_data and ego_pose
-78 per sample, 62 annotations per sample (trainval: 77 and 34). ``--copies 422`` is 34,182
-samples, about trainval's 34,149.
+sample_data and ego_pose record of its sweeps) copied N times with fresh tokens (every quoted
+32-hex token gets the copy's number as its first 4 hex digits; scene names get the copy's
+number), made trainval-like in every table's rows per sample (``replicate_tables``): each copy
+keeps 153 of the slice's 250 instances and their 2,754 of its 5,049 annotations (trainval:
+34.1 annotations and 1.9 instances per sample); 68 logs over all copies, the 2 map records
+and the 4 small tables (sensor, category, attribute, visibility) once. ``--copies 422`` is
+34,182 samples (trainval 34,149), 2,652,270 sample_data and ego_pose rows (2,631,083),
+1,162,188 annotations (1,166,187), 64,566 instances (64,386), 10,128 calibrated_sensor rows
+(10,200), 844 scenes (850), 68 logs, 2 maps (4).
 
-Each measurement runs in a fresh process: the tables read and the index of every sample
-built (``--split all``, 7 radar sweeps), wall time and peak RSS above the interpreter's start
-(``VmHWM``), the RSS left after the tables are dropped. car1 runs at several sizes (the
-slope and the fixed cost), the devkit (``NuScenes`` opened + the index built through it,
+Each measurement runs in a fresh process, phase by phase, each phase's peak RSS above the
+interpreter's start (``VmHWM``, reset between phases through /proc/self/clear_refs): the
+tables read; the index of every sample built (``--split all``, 7 radar sweeps); the RSS of
+the index alone once the tables are dropped; then, car1 only, a SampleInfo built for every
+sample (what a whole prepare asks of the index, one shard at a time) and for the samples of
+part 0 of 16 (what one ``--part 0/16`` asks). car1 runs at several sizes (the slope and the
+fixed cost), the devkit (``NuScenes`` opened + the index built through it,
 tests/devkit_index.py) at the small ones, as the baseline of the same run.
 
 Run: ``.venv/bin/python -m bench.bench_index_scale [--copies 8,32,422] [--devkit-copies 8,32]``;
@@ -36,11 +43,13 @@ REPO = Path(__file__).resolve().parents[1]
 REAL_DATAROOT = (REPO / ".." / "shared" / "nuscenes-real").resolve()
 VERSION = "v1.0-mini"
 TRAINVAL_SAMPLES = 34_149
+SAMPLES_PER_SHARD = 32  # car1 prepare's default
+PARTS = 16  # the part whose samples the probe builds: 0 of 16
 TOKEN = re.compile(rb'"[0-9a-f]{4}([0-9a-f]{28})"')
 
 _PROBE = r"""
 import gc, json, sys, time
-impl, dataroot, version = sys.argv[1:4]
+impl, dataroot, version, samples_per_shard, parts = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
 if impl == "devkit":
     from nuscenes.nuscenes import NuScenes
     from car1_data.nuscenes.index import resolve_split
@@ -48,33 +57,54 @@ if impl == "devkit":
 else:
     from car1_data.nuscenes.index import build_index
     from car1_data.nuscenes.tables import load_tables
-from car1_data.store.prepare import release_freed_memory
+from car1_data.store.prepare import part_shards, release_freed_memory
 
 def status(key):
     for line in open("/proc/self/status"):
         if line.startswith(key):
             return int(line.split()[1]) * 1024
 
+def peak_since_reset():
+    peak = status("VmHWM:")
+    with open("/proc/self/clear_refs", "w") as f:  # "5": reset the peak RSS to the current RSS
+        f.write("5")
+    return (peak - start) / 1e9
+
 gc.collect()
 start = status("VmRSS:")
+peak_since_reset()
 t0 = time.perf_counter()
 if impl == "devkit":
     tables = NuScenes(version=version, dataroot=dataroot, verbose=False)
-    t1 = time.perf_counter()
+else:
+    tables = load_tables(dataroot, version)
+t1 = time.perf_counter()
+tables_peak, tables_rss = peak_since_reset(), (status("VmRSS:") - start) / 1e9
+if impl == "devkit":
     names = resolve_split("all", [s["name"] for s in tables.scene], dataroot, version)
     index = devkit_index(tables, names, "all", radar_sweeps=7)
 else:
-    tables = load_tables(dataroot, version)
-    t1 = time.perf_counter()
     index = build_index(dataroot, version, "all", radar_sweeps=7, progress=False, tables=tables)
 t2 = time.perf_counter()
-peak = status("VmHWM:")
+index_peak = peak_since_reset()
 del tables
 release_freed_memory()
-print(json.dumps({"impl": impl, "samples": len(index), "tables_s": t1 - t0, "index_s": t2 - t1, "total_s": t2 - t0,
-                  "peak_gb": (peak - start) / 1e9, "after_gb": (status("VmRSS:") - start) / 1e9,
-                  "sweeps": sum(len(c) for s in index.samples for c in s.radars),
-                  "annotations": sum(len(s.annotations) for s in index.samples)}))
+out = {"impl": impl, "samples": len(index), "tables_s": t1 - t0, "index_s": t2 - t1, "total_s": t2 - t0,
+       "tables_peak_gb": tables_peak, "tables_gb": tables_rss, "index_peak_gb": index_peak,
+       "peak_gb": max(tables_peak, index_peak), "index_gb": (status("VmRSS:") - start) / 1e9}
+if impl == "car1":
+    shards = -(-len(index) // samples_per_shard)
+    t3 = time.perf_counter()  # SampleInfo built and let go, as prepare's workers do shard by shard
+    part = [len(s.annotations) for k in part_shards(shards, (0, parts))
+            for s in index.samples.span(k * samples_per_shard, (k + 1) * samples_per_shard)]
+    t4 = time.perf_counter()
+    sweeps = annotations = 0
+    for s in index.samples:
+        sweeps += sum(len(c) for c in s.radars)
+        annotations += len(s.annotations)
+    t5 = time.perf_counter()
+    out.update(part_samples=len(part), part_samples_s=t4 - t3, every_sample_s=t5 - t4, sweeps=sweeps, annotations=annotations)
+print(json.dumps(out))
 """
 
 
@@ -120,11 +150,11 @@ def kept_instances(instances: list[dict], samples: int) -> set[str]:
     return {r["token"] for r in ranked[start:start + n]}
 
 
-def replicate_tables(source: Path, version: str, target: Path, copies: int) -> Path:
+def replicate_tables(source: Path, version: str, target: Path, copies: int) -> dict[str, int]:
     """A dataroot whose tables are ``copies`` copies of ``source``'s with fresh tokens,
     trainval-like in every table's rows per sample: the instances of ``kept_instances`` and
     their annotations only, 68 logs over all copies (34 groups of the slice's 2), the 2 map
-    records once (listing every log), the 4 small tables once."""
+    records once (listing every log), the 4 small tables once. Returns the rows written per table."""
     (target / version).mkdir(parents=True, exist_ok=True)
     (target / "maps").symlink_to(source / "maps")  # the devkit opens the map masks the map table names
     tables = {p.stem: json.loads(p.read_bytes()) for p in sorted((source / version).glob("*.json"))}
@@ -135,13 +165,16 @@ def replicate_tables(source: Path, version: str, target: Path, copies: int) -> P
     token = _token_pattern({r["token"] for name in SHARED_TABLES for r in tables[name]})
     for record in tables["map"]:
         record["log_tokens"] = [f"{j:04x}{t[4:]}" for j in range(groups) for t in record["log_tokens"]]
+    written = {}
     for name, records in tables.items():
         with open(target / version / f"{name}.json", "wb") as out:
             if name in SHARED_TABLES or name == "map":  # the map records' log tokens are the copies' already
                 out.write(b"[" + _body(records) + b"]")
+                written[name] = len(records)
                 continue
             out.write(b"[")
             template = _template(_body(records), token)
+            written[name] = len(records) * (groups if name == "log" else copies)
             for k in range(groups if name == "log" else copies):
                 if name == "scene":  # names unique per copy; the log of the copy's group
                     renamed = [{**r, "name": f"{r['name']}-copy{k:04d}"} for r in json.loads(b"[" + _copy(template, k) + b"]")]
@@ -152,17 +185,14 @@ def replicate_tables(source: Path, version: str, target: Path, copies: int) -> P
                     text = _copy(template, k)
                 out.write((b",\n" if k else b"") + text)
             out.write(b"]")
-    return target
-
-
-def row_counts(root: Path) -> dict[str, int]:
-    return {p.stem: len(json.loads(p.read_bytes())) for p in sorted((root / VERSION).glob("*.json"))}
+    return written
 
 
 def probe(impl: str, dataroot: Path) -> dict:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])]),
            "OMP_NUM_THREADS": "1"}
-    run = subprocess.run([sys.executable, "-c", _PROBE, impl, str(dataroot), VERSION], capture_output=True, text=True,
+    run = subprocess.run([sys.executable, "-c", _PROBE, impl, str(dataroot), VERSION, str(SAMPLES_PER_SHARD), str(PARTS)],
+                         capture_output=True, text=True,
                          env=env, cwd=REPO)
     if run.returncode != 0:
         raise RuntimeError(f"{impl} probe failed: {run.stderr[-2000:]}")
@@ -193,11 +223,12 @@ def main() -> None:
     rows = []
     try:
         for n in copies:
-            root = replicate_tables(REAL_DATAROOT, VERSION, work / f"copies-{n}", n)
+            root = work / f"copies-{n}"
+            written = replicate_tables(REAL_DATAROOT, VERSION, root, n)
             size = sum(p.stat().st_size for p in (root / VERSION).glob("*.json"))
             for impl in ("car1", "devkit"):
                 if n in (car1_copies if impl == "car1" else devkit_copies):
-                    row = {**probe(impl, root), "copies": n, "json_gb": size / 1e9}
+                    row = {**probe(impl, root), "copies": n, "json_gb": size / 1e9, "rows": written}
                     rows.append(row)
                     print(json.dumps(row), flush=True)
             shutil.rmtree(root)
@@ -215,20 +246,27 @@ def report(rows: list[dict], load: str) -> list[str]:
         chosen = [r for r in rows if r["impl"] == impl]
         return [r["samples"] for r in chosen], [r[key] for r in chosen]
 
+    largest = max(rows, key=lambda r: r["samples"])
     lines = [
         "## Indexing at v1.0-trainval scale: car1's table reader against the devkit",
         "",
-        "`bench/bench_index_scale.py`: the real slice's 13 tables copied N times with fresh tokens (real rows per "
-        "sample: 78 sample_data and ego_pose, 62 annotations; trainval has 77 and 34), every sample indexed with 7 "
-        f"radar sweeps (`--split all`), each run in a fresh process; peak RSS above the interpreter's start. "
+        "`bench/bench_index_scale.py`: the real slice's 13 tables copied N times with fresh tokens, trainval-like in every "
+        "table's rows per sample (each copy keeps 153 of the slice's 250 instances and their annotations; 68 logs; the "
+        "small tables once); every sample indexed with 7 radar sweeps (`--split all`), each run in a fresh process; "
+        "each phase's peak RSS above the interpreter's start (the build's peak includes the tables it reads from). "
         f"{machine_line()}, {load}.",
         "",
-        "| implementation | samples | JSON (GB) | read tables (s) | build index (s) | total (s) | peak RSS (GB) | RSS after the tables are dropped (GB) |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        f"Rows at {largest['copies']} copies against v1.0-trainval's: "
+        + ", ".join(f"{name} {largest['rows'][name]:,} ({TRAINVAL_ROWS[name]:,})" for name in TRAINVAL_ROWS) + ".",
+        "",
+        "| implementation | samples | JSON (GB) | read tables (s) | its peak (GB) | build index (s) | its peak (GB) | "
+        "total (s) | the index alone (GB) | a SampleInfo for every sample (s) |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in rows:
-        lines.append(f"| {r['impl']} | {r['samples']:,} | {r['json_gb']:.2f} | {r['tables_s']:.2f} | {r['index_s']:.2f} | "
-                     f"{r['total_s']:.2f} | {r['peak_gb']:.2f} | {r['after_gb']:.2f} |")
+        every = f"{r['every_sample_s']:.2f}" if "every_sample_s" in r else "in the build"
+        lines.append(f"| {r['impl']} | {r['samples']:,} | {r['json_gb']:.2f} | {r['tables_s']:.2f} | {r['tables_peak_gb']:.2f} | "
+                     f"{r['index_s']:.2f} | {r['index_peak_gb']:.2f} | {r['total_s']:.2f} | {r['index_gb']:.2f} | {every} |")
     lines += ["", "| implementation | fixed cost (s) | per 1,000 samples (s) | at 34,149 samples (s) | peak RSS at 34,149 samples (GB) |",
               "| --- | ---: | ---: | ---: | ---: |"]
     projected = {}
@@ -243,11 +281,26 @@ def report(rows: list[dict], load: str) -> list[str]:
         projected[impl] = a + b * TRAINVAL_SAMPLES
         lines.append(f"| {impl} | {a:.2f} | {b * 1e3:.2f} | {projected[impl]:.1f}{'' if measured else ' (projected)'} | "
                      f"{pa + pb * TRAINVAL_SAMPLES:.2f}{'' if measured else ' (projected)'} |")
+    if "car1" in projected and "every_sample_s" in largest:
+        scale = TRAINVAL_SAMPLES / largest["samples"]
+        fixed, every = projected["car1"], largest["every_sample_s"] * scale
+        lines += [
+            "",
+            f"What `car1 prepare --part I/N` pays for the index at 34,149 samples: every part reads the tables and builds the "
+            f"columns of its whole split ({fixed:.0f} s, before its workers start: the store's layout needs the whole split's "
+            f"sample count, box capacity and categories, and a part finds its samples by their shard number); each shard "
+            f"goes to a worker as columns (`SampleColumns.span`), and the worker builds the SampleInfo of its samples "
+            f"({every:.1f} s of CPU for all 34,149, so about {every:.1f}/N s a part, spread over its workers; measured for "
+            f"part 0/{PARTS}: {largest['part_samples']:,} samples in {largest['part_samples_s']:.2f} s).",
+            "",
+            "| parts N | before the workers start, per part (s) | SampleInfo in the workers, per part (CPU s) | all parts (CPU s) |",
+            "| ---: | ---: | ---: | ---: |",
+        ]
+        for parts in (1, 4, 16, 64):
+            lines.append(f"| {parts} | {fixed:.0f} | {every / parts:.1f} | {parts * fixed + every:,.0f} |")
     if len(projected) == 2:
-        lines += ["", f"car1 indexes trainval {projected['devkit'] / projected['car1']:.0f}x faster than the devkit path "
-                  f"({projected['car1']:.0f} s against {projected['devkit']:.0f} s). Every `car1 prepare --part I/N` "
-                  f"reads the tables and indexes its splits itself: N parts cost N x {projected['car1']:.0f} s of CPU in "
-                  f"all, {projected['car1']:.0f} s of wall time each, before their workers start."]
+        lines += ["", f"car1 reads the tables and builds the index of trainval {projected['devkit'] / projected['car1']:.0f}x "
+                  f"faster than the devkit path ({projected['car1']:.0f} s against {projected['devkit']:.0f} s)."]
     return lines
 
 

@@ -68,6 +68,17 @@ def test_index_is_plain_data(real_index):
     assert not modules, modules
 
 
+def test_a_span_of_the_index_is_its_samples_and_pickles_only_them(real_index):
+    """What prepare sends a worker for a shard: SampleColumns.span, unpickled, gives the same
+    SampleInfo field by field as the whole index at those positions."""
+    samples = real_index.samples
+    for start, stop in ((0, 32), (32, 64), (64, 96), (40, 41), (5, 5)):
+        span = pickle.loads(pickle.dumps(samples.span(start, stop)))
+        assert len(span) == len(range(81)[start:stop])
+        assert not index_differences(span, tuple(samples[start:stop]))
+    assert len(pickle.dumps(samples.span(0, 8))) < len(pickle.dumps(samples)) / 5
+
+
 def test_ref_is_lidar_key_frame_ego_pose(real_index, real_nusc):
     for sample in real_index.samples[::10]:
         lidar = real_nusc.get("sample_data", real_nusc.get("sample", sample.token)["data"]["LIDAR_TOP"])

@@ -14,6 +14,7 @@ cameras and radars.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from collections.abc import Sequence
@@ -163,6 +164,17 @@ class SampleColumns(Sequence):
             raise IndexError(f"sample {key} of {len(self)}")
         return self.sample(k % len(self))
 
+    def span(self, start: int, stop: int) -> SampleColumns:
+        """Samples start..stop as SampleColumns of their own (views: nothing is copied here; a
+        pickle of it holds only their rows: what a prepare worker is sent for a shard)."""
+        start, stop, _ = slice(start, stop).indices(len(self))
+        stop = max(start, stop)
+        a, b = int(self.annotation_offsets[start]), int(self.annotation_offsets[stop])
+        per_sample = {name: getattr(self, name)[start:stop] for name in _PER_SAMPLE_FIELDS}
+        per_annotation = {name: getattr(self, name)[a:b] for name in _PER_ANNOTATION_FIELDS}
+        return dataclasses.replace(self, **per_sample, **per_annotation,
+                                   annotation_offsets=self.annotation_offsets[start:stop + 1] - a)
+
     def sample(self, s: int) -> SampleInfo:
         root = self.root
         cameras = tuple(
@@ -216,6 +228,13 @@ class SampleColumns(Sequence):
 
     def categories_present(self) -> list[str]:
         return sorted(self.category_names[np.unique(self.annotation_category)].tolist())
+
+
+_PER_SAMPLE_FIELDS = tuple(f.name for f in dataclasses.fields(SampleColumns)
+                           if f.name not in ("root", "scene_name", "scene_description", "category_names")
+                           and not f.name.startswith("annotation_"))
+_PER_ANNOTATION_FIELDS = tuple(f.name for f in dataclasses.fields(SampleColumns)
+                               if f.name.startswith("annotation_") and f.name != "annotation_offsets")
 
 
 def _strings(tokens: np.ndarray) -> np.ndarray:
@@ -336,7 +355,7 @@ def build_index(
         radar_is_key_frame=tables.data_is_key_frame[radar_rows],
         radar_dt=microseconds_to_seconds(t_ref[:, None, None] - tables.data_timestamp[radar_rows]),
         radar_to_ref=np.matmul(global_to_ref[:, None, None], _sensor_to_global(tables, radar_chain)),
-        category_names=tables.category_name,
+        category_names=tables.category_name.copy(),
         **_annotations_of_samples(tables, rows, global_to_ref),
     )
     return NuScenesIndex(str(root), version, split, radar_sweeps, scenes, samples)

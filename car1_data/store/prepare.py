@@ -27,6 +27,7 @@ import queue
 import shutil
 import time
 import uuid
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -260,7 +261,7 @@ def _init_worker(ticks) -> None:
     _TICKS = ticks
 
 
-def write_shard(shard: int, start: int, samples: list[SampleInfo], options: PrepareOptions, layout: StoreLayout) -> dict:
+def write_shard(shard: int, start: int, samples: Sequence[SampleInfo], options: PrepareOptions, layout: StoreLayout) -> dict:
     """Prepare ``samples`` (rows start..start+len) and write them as whole shards, then the
     shard's marker. Returns the marker's content.
 
@@ -596,7 +597,7 @@ def _run_shards(todo, index: NuScenesIndex, options: PrepareOptions, layout: Sto
         _init_worker(None)
         for k, start in todo:
             try:
-                marker = write_shard(k, start, list(index.samples[start : start + per]), options, layout)
+                marker = write_shard(k, start, index.samples.span(start, start + per), options, layout)
             except Exception as err:
                 raise _abort_error(err, k, path, options) from None
             bar.update(marker["samples"])
@@ -607,7 +608,8 @@ def _run_shards(todo, index: NuScenesIndex, options: PrepareOptions, layout: Sto
         pool = cf.ProcessPoolExecutor(max_workers=min(options.workers, len(todo)), mp_context=context,
                                       initializer=_init_worker, initargs=(ticks,))
         try:
-            shard_of = {pool.submit(write_shard, k, start, list(index.samples[start : start + per]), options, layout): k
+            # a shard's samples go as columns (SampleColumns.span): its SampleInfo are built in the worker
+            shard_of = {pool.submit(write_shard, k, start, index.samples.span(start, start + per), options, layout): k
                         for k, start in todo}
             pending = set(shard_of)
             while pending:
