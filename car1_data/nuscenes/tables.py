@@ -272,7 +272,9 @@ def check_dataroot(dataroot: str | Path, version: str) -> Path:
     return root
 
 
-CHUNK_BYTES = 64 << 20  # a table is decoded this much JSON at a time
+# a table is decoded this much JSON at a time: a piece's records stay in the CPU caches while
+# they become columns (measured: 1.6x faster than 64 MB pieces)
+CHUNK_BYTES = 1 << 20
 _LEADING_SPACE = re.compile(rb"\s*")
 
 
