@@ -772,7 +772,7 @@ def release_freed_memory() -> None:
 
 
 def _build_indexes(options: PrepareOptions, names: list[str]) -> list[NuScenesIndex]:
-    """The plain-data index of each split. The tables (about 1 GB of columns for trainval)
+    """The plain-data index of each split. The tables (about 1.3 GB of columns for trainval)
     live only in this function's frame: nothing returned refers to them."""
     tables = load_tables(options.dataroot, options.version)
     known = set(tables.category_name.tolist())
