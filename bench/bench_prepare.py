@@ -1,18 +1,25 @@
 """``car1 prepare`` against a straightforward nuscenes-devkit implementation of the same
-outputs, one worker each, on the same samples in one run; and bytes on disk per sample
-against the dataroot's.
+outputs, one worker each, on the same samples in one run, at several sizes: the time per
+sample (the slope of a line fitted to end-to-end time against samples) apart from the fixed
+cost (its intercept: tables or devkit opened, index, store created, finalised); car1's slope
+against its own ``prepare_sample`` (image work included) measured inside the same runs; and
+bytes on disk per sample against the dataroot's.
 
 The baseline (``devkit_prepare``) is what one writes with the devkit at hand:
 ``RadarPointCloud.from_file_multisweep`` per radar (filters disabled) moved from LIDAR_TOP into
 ref, velocities rotated by hand; ``nusc.get_box`` moved into ref; full-size JPEG decode +
 ``cv2.resize`` + encode; labels by testing cell centres in each vehicle footprint's bounding
-box with matplotlib's point-in-polygon. It writes the same arrays, whole shards at a time as
-car1 does, so the ratio compares the per-sample work.
+box with matplotlib's point-in-polygon. It writes the same arrays, whole shards at a time
+through zarr-python.
 
-Run: ``.venv/bin/python -m bench.bench_prepare``; results go to docs/benchmarks.md.
+Run: ``.venv/bin/python -m bench.bench_prepare [--json out.json] [--before earlier.json]``;
+results go to docs/benchmarks.md (``--before``: a table of an earlier run, e.g. of another
+commit, printed beside this one's).
 """
 from __future__ import annotations
 
+import argparse
+import json
 import os
 import shutil
 import subprocess
@@ -39,7 +46,8 @@ from car1_data.store.layout import GRIDS_STORED, create_store, encode_token, sto
 REPO = Path(__file__).resolve().parents[1]
 REAL_DATAROOT = (REPO / ".." / "shared" / "nuscenes-real").resolve()
 REAL_VERSION = "v1.0-mini"
-REAL_SAMPLES = 40
+REAL_SIZES = (10, 25, 40)  # samples of the real slice's val split (key frames only)
+SYNTH_SIZES = (12, 30, 48)  # samples of the synthetic world (4 scenes x 12 key frames, 7 sweeps)
 SYNTH_SWEEPS = 7
 IMAGE_SIZE = (1000, 562)  # the baseline's resize: 0.625 of 1600x900, rounded
 IMAGE_FORMATS = ("original", "jpeg")
@@ -222,12 +230,41 @@ def devkit_prepare(dataroot: Path, version: str, split: str, limit: int | None, 
 
 def car1_prepare(dataroot: Path, version: str, split: str, limit: int | None, sweeps: int, out: Path,
                  missing_sweeps: str = "fail", image_format: str = "jpeg") -> dict:
-    started = time.perf_counter()
-    (summary,) = prepare(PrepareOptions(dataroot=str(dataroot), version=version, split=split, out=str(out), limit=limit,
-                                        radar_sweeps=sweeps, missing_sweeps=missing_sweeps, workers=1, progress=False,
-                                        image_format=image_format))
-    return {"samples": summary.samples, "seconds": time.perf_counter() - started, "bytes": summary.bytes_on_disk,
-            "path": summary.path}
+    """car1 prepare end to end in this process (one worker), timing inside it the seconds spent
+    in ``prepare_sample`` and in ``write_shard`` (which calls it, then encodes and writes)."""
+    import car1_data.store.prepare as prepare_module
+
+    inside = {"prepare_sample": 0.0, "write_shard": 0.0}
+
+    def timed(name, fn):
+        def call(*args, **kwargs):
+            started = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                inside[name] += time.perf_counter() - started
+        return call
+
+    originals = prepare_module.prepare_sample, prepare_module.write_shard
+    prepare_module.prepare_sample = timed("prepare_sample", originals[0])
+    prepare_module.write_shard = timed("write_shard", originals[1])
+    try:
+        started = time.perf_counter()
+        (summary,) = prepare(PrepareOptions(dataroot=str(dataroot), version=version, split=split, out=str(out),
+                                            limit=limit, radar_sweeps=sweeps, missing_sweeps=missing_sweeps, workers=1,
+                                            progress=False, image_format=image_format))
+        seconds = time.perf_counter() - started
+    finally:
+        prepare_module.prepare_sample, prepare_module.write_shard = originals
+    return {"samples": summary.samples, "seconds": seconds, "bytes": summary.bytes_on_disk, "path": summary.path,
+            "prepare_sample": inside["prepare_sample"], "encode_write": inside["write_shard"] - inside["prepare_sample"]}
+
+
+def fit_line(sizes, seconds) -> tuple[float, float]:
+    """(slope, intercept) of the least-squares line through (size, seconds)."""
+    x, y = np.asarray(sizes, dtype=float), np.asarray(seconds, dtype=float)
+    slope = ((x - x.mean()) * (y - y.mean())).sum() / ((x - x.mean()) ** 2).sum()
+    return float(slope), float(y.mean() - slope * x.mean())
 
 
 def dataroot_bytes_per_sample(store_path: str, dataroot: Path, version: str, sweeps: int) -> float:
@@ -280,81 +317,149 @@ def warm_file_cache(dataroot: Path) -> None:
                     pass
 
 
-def compare(name: str, dataroot: Path, version: str, split: str, limit: int | None, sweeps: int,
+def compare(name: str, dataroot: Path, version: str, split: str, sizes: tuple[int, ...], sweeps: int,
             missing_sweeps: str, work: Path) -> dict:
-    """The devkit baseline once, then car1 with each image format, one after the other."""
+    """Each contender at each size (the devkit baseline, then car1 with each image format),
+    one after the other; a line fitted per contender."""
     warm_file_cache(dataroot)
-    base = devkit_prepare(dataroot, version, split, limit, sweeps, work / f"{name}-devkit")
-    devkit_bytes = directory_bytes(Path(work / f"{name}-devkit" / f"{split}.zarr"))
-    result = {"name": name, "samples": base["samples"], "sweeps": sweeps, "devkit_rate": base["samples"] / base["seconds"],
-              "devkit_open": base["open_seconds"], "devkit_store_per_sample": devkit_bytes / base["samples"],
-              "formats": {}}
+    result = {"name": name, "sizes": list(sizes), "sweeps": sweeps, "devkit": [], "formats": {}}
+    for n in sizes:
+        base = devkit_prepare(dataroot, version, split, n, sweeps, work / f"{name}-devkit-{n}")
+        assert base["samples"] == n, (base, n)
+        base["bytes"] = directory_bytes(Path(work / f"{name}-devkit-{n}" / f"{split}.zarr"))
+        result["devkit"].append(base)
     for image_format in IMAGE_FORMATS:
-        ours = car1_prepare(dataroot, version, split, limit, sweeps, work / f"{name}-car1-{image_format}", missing_sweeps,
-                            image_format)
-        assert base["samples"] == ours["samples"], (base, ours)
+        runs = []
+        for n in sizes:
+            ours = car1_prepare(dataroot, version, split, n, sweeps, work / f"{name}-car1-{image_format}-{n}",
+                                missing_sweeps, image_format)
+            assert ours["samples"] == n, (ours, n)
+            runs.append(ours)
         result["formats"][image_format] = {
-            "car1_rate": ours["samples"] / ours["seconds"], "store_per_sample": ours["bytes"] / ours["samples"],
-            "image_seconds": image_seconds_per_sample(dataroot, version, split, limit, image_format),
+            "runs": runs,
+            "image_seconds": image_seconds_per_sample(dataroot, version, split, max(sizes), image_format),
         }
-        result.setdefault("dataroot_per_sample", dataroot_bytes_per_sample(ours["path"], dataroot, version, sweeps))
+        result.setdefault("dataroot_per_sample", dataroot_bytes_per_sample(runs[-1]["path"], dataroot, version, sweeps))
     return result
 
 
+def summarise(result: dict) -> dict:
+    """Per contender: slope (s/sample), intercept (s); car1's in-process prepare_sample and
+    encode + write per sample (over every run)."""
+    sizes = result["sizes"]
+    devkit = fit_line(sizes, [r["seconds"] for r in result["devkit"]])
+    out = {"devkit": devkit, "devkit_open": result["devkit"][-1]["open_seconds"],
+           "devkit_store_per_sample": result["devkit"][-1]["bytes"] / sizes[-1], "formats": {}}
+    for image_format, f in result["formats"].items():
+        runs = f["runs"]
+        total = sum(r["samples"] for r in runs)
+        out["formats"][image_format] = {
+            "line": fit_line(sizes, [r["seconds"] for r in runs]),
+            "prepare_sample": sum(r["prepare_sample"] for r in runs) / total,
+            "encode_write": sum(r["encode_write"] for r in runs) / total,
+            "image": f["image_seconds"],
+            "end_to_end_ratio": (result["devkit"][-1]["seconds"] / runs[-1]["seconds"]),
+            "store_per_sample": runs[-1]["bytes"] / runs[-1]["samples"],
+        }
+    return out
+
+
+def table_lines(results: list[dict]) -> list[str]:
+    lines = [
+        "| data | sizes | car1 --image-format | car1 ms/sample (slope) | car1 fixed s | devkit ms/sample | devkit fixed s | "
+        "speed-up per sample | speed-up end to end (largest) | car1 `prepare_sample` ms (image work) | encode + write ms | "
+        "slope / `prepare_sample` |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in results:
+        s = summarise(r)
+        for image_format, f in s["formats"].items():
+            slope, fixed = f["line"]
+            lines.append(
+                f"| {r['name']} | {'/'.join(map(str, r['sizes']))} | {image_format} | {slope * 1e3:.1f} | {fixed:.2f} | "
+                f"{s['devkit'][0] * 1e3:.0f} | {s['devkit'][1]:.2f} | {s['devkit'][0] / slope:.1f}x | "
+                f"{f['end_to_end_ratio']:.1f}x | {f['prepare_sample'] * 1e3:.1f} ({f['image'] * 1e3:.1f}) | "
+                f"{f['encode_write'] * 1e3:.1f} | {slope / f['prepare_sample']:.2f}x |")
+    return lines
+
+
 def make_synthetic_world(out: Path) -> Path | None:
-    command = [str(Path(sys.executable).parent / "car1"), "synth", "--out", str(out), "--scenes", "2", "--samples", "6",
+    command = [str(Path(sys.executable).parent / "car1"), "synth", "--out", str(out), "--scenes", "4", "--samples", "12",
                "--val-scenes", "1"]
     try:
-        done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+        done = subprocess.run(command, capture_output=True, text=True, timeout=900)
     except (OSError, subprocess.TimeoutExpired):
         return None
     return out if done.returncode == 0 else None
 
 
 def main() -> list[dict]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", type=Path, help="also write the raw results here")
+    parser.add_argument("--before", type=Path, help="raw results (--json) of an earlier run, shown as a second table")
+    parser.add_argument("--before-label", default="before", help="what the earlier run was (a commit)")
+    parser.add_argument("--synth-world", type=Path, help="an existing `car1 synth --scenes 4 --samples 12` world")
+    args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="car1-bench-prepare-"))
     results, notes = [], []
     try:
         results.append(compare("nuscenes-real (v1.0-mini val, key frames only)", REAL_DATAROOT, REAL_VERSION, "val",
-                               REAL_SAMPLES, 1, "fail", work))
-        world = make_synthetic_world(work / "synth")
+                               REAL_SIZES, 1, "fail", work))
+        world = args.synth_world or make_synthetic_world(work / "synth")
         if world is None:
             notes.append("synthetic world: `car1 synth` unavailable or failed; not measured.")
         else:
-            results.append(compare(f"synthetic world (car1 synth, 2 scenes x 6 samples, {SYNTH_SWEEPS} sweeps)", world,
-                                   "v1.0-trainval", "all", None, SYNTH_SWEEPS, "fail", work))
+            results.append(compare(f"synthetic world (car1 synth, {SYNTH_SWEEPS} sweeps)", world,
+                                   "v1.0-trainval", "all", SYNTH_SIZES, SYNTH_SWEEPS, "fail", work))
     finally:
         shutil.rmtree(work, ignore_errors=True)
+    for r in results:  # paths of deleted stores: not worth keeping
+        for f in r["formats"].values():
+            for run in f["runs"]:
+                run.pop("path", None)
+    if args.json:
+        args.json.write_text(json.dumps({"machine": machine_line(), "results": results}, indent=1))
     lines = [
         "## car1 prepare vs a straightforward nuscenes-devkit implementation",
         "",
-        f"`bench/bench_prepare.py`: one worker each, the same samples, one run, files pre-read into the page cache; "
-        f"both end to end (devkit opened, every array computed, whole shards written with the same zarr layout). "
-        f"Baseline: `RadarPointCloud.from_file_multisweep` (filters disabled) + velocities rotated by hand, `nusc.get_box` "
-        f"moved into ref, full-size `cv2.imread` + `cv2.resize` + encode, labels by matplotlib point-in-polygon over each "
-        f"vehicle footprint's bounding box. {machine_line()}.",
+        f"`bench/bench_prepare.py`: one worker each, the same samples, files pre-read into the page cache; each contender "
+        f"end to end (devkit or tables opened, index, every array computed, whole shards written, store finalised) at "
+        f"several sizes, one after the other in one run, and a least-squares line through (samples, seconds): its slope is "
+        f"the cost per sample, its intercept the fixed cost. Baseline: `RadarPointCloud.from_file_multisweep` (filters "
+        f"disabled) + velocities rotated by hand, `nusc.get_box` moved into ref, full-size `cv2.imread` + `cv2.resize` + "
+        f"encode, labels by matplotlib point-in-polygon over each vehicle footprint's bounding box, shards written through "
+        f"zarr-python. {machine_line()}.",
         "",
-        "| data | samples | sweeps | car1 --image-format | car1 samples/s/worker | devkit samples/s/worker | speed-up | car1 image work share | car1 store MB/sample | dataroot MB/sample | store / dataroot |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        *table_lines(results),
+        "",
+        "`prepare_sample` ms: car1's own work per sample (every array's row of one sample: images, radar accumulation, "
+        "boxes, labels), timed inside the same runs; in brackets the 6 camera images alone (timed alone, same samples: "
+        "for `original` reading each file and checking its header, for `jpeg` libjpeg-turbo's DCT-scaled decode to 5/8 "
+        "and a q95 4:2:0 encode). Encode + write ms: the rest of `write_shard` per sample (zstd + CRC32C of every chunk, "
+        "shard index, files written). slope / `prepare_sample`: what a sample costs end to end against its own work "
+        "(goal: within 1.5x); the rest of the slope beyond these two is the index and progress per sample.",
+        "",
+        "| data | car1 --image-format | car1 store MB/sample | devkit store MB/sample | dataroot MB/sample | store / dataroot |",
+        "| --- | --- | --- | --- | --- | --- |",
     ]
     for r in results:
-        for image_format, f in r["formats"].items():
-            lines.append(
-                f"| {r['name']} | {r['samples']} | {r['sweeps']} | {image_format} | {f['car1_rate']:.2f} | {r['devkit_rate']:.2f} | "
-                f"{f['car1_rate'] / r['devkit_rate']:.2f}x | {f['image_seconds'] * f['car1_rate']:.0%} | "
-                f"{f['store_per_sample'] / 1e6:.3f} | {r['dataroot_per_sample'] / 1e6:.3f} | "
-                f"{f['store_per_sample'] / r['dataroot_per_sample']:.2f} |")
-    lines.append("")
-    lines.append("Image work share: the part of car1's time per sample spent on the 6 camera images (timed alone, same "
-                 "samples): for `original` reading each file and checking its header (the bytes are stored unchanged), "
-                 "for `jpeg` libjpeg-turbo's DCT-scaled decode straight to 5/8 (1000x563) and a q95 4:2:0 encode. The "
-                 "baseline decodes full size, resizes with cv2.INTER_AREA and encodes. Dataroot bytes per sample: the 6 "
-                 "key-frame JPEGs (1600x900) plus the radar PCDs a sample reads (up to `sweeps` per radar that exist on "
-                 "disk); the store holds the JPEGs (zero-padded, zstd level 1), radar, boxes, labels and calibration. "
-                 "Devkit open time (included in both): "
-                 + ", ".join(f"{r['devkit_open']:.1f} s ({r['name'].split(' ')[0]})" for r in results) + ". "
-                 "Both contenders ran one after the other on a machine shared with other jobs; compare the ratio, "
-                 "not the absolute rates.")
+        s = summarise(r)
+        for image_format, f in s["formats"].items():
+            lines.append(f"| {r['name']} | {image_format} | {f['store_per_sample'] / 1e6:.3f} | "
+                         f"{s['devkit_store_per_sample'] / 1e6:.3f} | {r['dataroot_per_sample'] / 1e6:.3f} | "
+                         f"{f['store_per_sample'] / r['dataroot_per_sample']:.2f} |")
+    lines += [
+        "",
+        "Dataroot bytes per sample: the 6 key-frame JPEGs (1600x900) plus the radar PCDs a sample reads (up to `sweeps` "
+        "per radar that exist on disk); the store holds the JPEGs (zero-padded, zstd level 1), radar, boxes, labels and "
+        "calibration. Devkit open time (in its fixed cost): "
+        + ", ".join(f"{summarise(r)['devkit_open']:.1f} s ({r['name'].split(' ')[0]})" for r in results) + ". "
+        "The machine is shared with other jobs: compare ratios within a table, not absolute rates across tables.",
+    ]
+    if args.before and args.before.is_file():
+        before = json.loads(args.before.read_text())
+        lines += ["", f"### {args.before_label}", "", f"The same bench, an earlier run ({before['machine']}):", "",
+                  *table_lines(before["results"])]
     lines.extend(notes)
     write_section("prepare", "\n".join(lines))
     print("\n".join(lines))

@@ -6,10 +6,10 @@ spec keys (``record`` required, the rest optional):
 ``record``: a folder; every process appends one JSON line per shard it starts (shard, time,
     pid, live NuScenes objects) and the command one line when its shards start;
 ``fail_shard`` and ``fail``: shard ``fail_shard`` fails with ``fail``: "MemoryError",
-    "crash" (the worker kills itself with SIGKILL) or "ENOSPC" (the zarr store's first
-    write of that shard raises a full disk, as a real full disk would);
+    "crash" (the worker kills itself with SIGKILL) or "ENOSPC" (the shard's first file,
+    sample/token's, raises a full disk when written, as a real full disk would);
 ``sleep``: seconds every other shard waits before it starts working;
-``slow_key``: a store key prefix whose write first sleeps ``slow_seconds`` (for kill -9).
+``slow_key``: a store key prefix whose file write first sleeps ``slow_seconds`` (for kill -9).
 """
 from __future__ import annotations
 
@@ -58,10 +58,10 @@ def install_from_env() -> None:
         return
     spec = json.loads(os.environ[ENV])
     record = Path(spec["record"])
+    import car1_data.store.layout as layout
     import car1_data.store.prepare as prepare
-    from zarr.storage import LocalStore
 
-    write_shard, run_shards, store_set = prepare.write_shard, prepare._run_shards, LocalStore.set
+    write_shard, run_shards, write_file = prepare.write_shard, prepare._run_shards, layout.write_store_file
 
     @functools.wraps(write_shard)  # same name and module: the pool pickles it by reference
     def faulty_write_shard(shard, *args, **kwargs):
@@ -82,11 +82,12 @@ def install_from_env() -> None:
         _append(record / f"parent-{os.getpid()}.jsonl", {"t": time.time(), "table_objects": live_table_objects()})
         return run_shards(*args, **kwargs)
 
-    async def faulty_set(self, key, value):
-        if spec.get("fail") == "ENOSPC" and key.startswith(f"sample/token/c/{spec['fail_shard']}/"):
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(Path(str(self.root)) / key))
-        if spec.get("slow_key") and key.startswith(spec["slow_key"]):
+    def faulty_write_file(path, buffers):
+        key = Path(path).as_posix()
+        if spec.get("fail") == "ENOSPC" and f".zarr/sample/token/c/{spec['fail_shard']}/" in key:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        if spec.get("slow_key") and f".zarr/{spec['slow_key']}" in key:
             time.sleep(spec["slow_seconds"])
-        return await store_set(self, key, value)
+        return write_file(path, buffers)
 
-    prepare.write_shard, prepare._run_shards, LocalStore.set = faulty_write_shard, recording_run_shards, faulty_set
+    prepare.write_shard, prepare._run_shards, layout.write_store_file = faulty_write_shard, recording_run_shards, faulty_write_file

@@ -1,6 +1,6 @@
 """The parts of bench/bench_full_step.py and bench/bench_gpu_train.py that run without a GPU or a
 full-size step: the activation accounting, the memory model, the metrics reading, the FLOP count
-and the report (the GPU script's --smoke mode). No timed assertions."""
+and the report (the GPU script's --smoke mode); bench_prepare's line fit. No timed assertions."""
 from __future__ import annotations
 
 import json
@@ -152,3 +152,13 @@ def test_lss_bench_smoke_mode_compares_every_variant_with_naive(one_thread):
     for variant in bench_lss.VARIANTS:
         assert float(rows[variant][-1].strip(" |")) < 1e-5, rows[variant]
     assert "113,280 frustum points" in markdown  # 6 cameras x 8 x 20 features x 118 bins
+
+
+def test_prepare_bench_slope_and_fixed_cost_against_a_hand_computation():
+    """bench_prepare's line through (samples, seconds): exact on points on a line; on three
+    points off it, the least-squares slope and intercept worked by hand."""
+    from bench.bench_prepare import fit_line
+
+    assert fit_line([10, 25, 40], [1.5 + 0.02 * n for n in (10, 25, 40)]) == pytest.approx((0.02, 1.5))
+    # x = 0, 1, 2; y = 1, 2, 4: mean x 1, mean y 7/3; slope = (-1 * -4/3 + 1 * 5/3) / 2 = 3/2; intercept 7/3 - 3/2
+    assert fit_line([0, 1, 2], [1, 2, 4]) == pytest.approx((1.5, 7 / 3 - 1.5))

@@ -4,6 +4,7 @@ one shared store. Reference: an uninterrupted single-process run of the same opt
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -277,6 +278,49 @@ def test_finalize_detects_a_lost_or_damaged_shard_file(synth_world, reference, t
     [summary] = prepare(_options(synth_world, out))
     assert summary.resumed_shards == SHARDS - 2 and not leftover.exists()
     _assert_stores_equal(reference, out / "train.zarr")
+
+
+# --------------------------------------------------------------------------- the files themselves
+
+
+def test_shard_files_are_the_bytes_zarr_python_writes(synth_world, tmp_path):
+    """car1's own file encoder (ArrayFileWriter) against zarr-python: the train split prepared
+    with 3 samples per shard (8 samples: the last shard partial), every array's values written
+    again by zarr-python (``write_empty_chunks``) into a copy of the store's metadata; every
+    chunk and shard file equal byte for byte. Then rows zarr-python writes in its own way: an
+    all-zero row (a skipped sample's) inside a shard, through ArrayFileWriter's cached empty
+    chunk."""
+    from car1_data.store.layout import ArrayFileWriter
+
+    [summary] = prepare(_options(synth_world, tmp_path / "car1", samples_per_shard=3))
+    ours, theirs = Path(summary.path), tmp_path / "zarr" / "train.zarr"
+
+    def files(root: Path) -> dict:
+        return {p.relative_to(root).as_posix(): p.read_bytes() for p in root.rglob("*") if p.is_file() and p.name != "zarr.json"}
+
+    shutil.copytree(ours, theirs, ignore=lambda folder, names: [n for n in names if n == "c"])  # metadata only
+    mine = files(ours)
+    assert not files(theirs) and len(mine) == 3 * 27  # 3 files of each of the 27 arrays
+    a = zarr.open_group(str(ours), mode="r")
+    names = sorted(n for n, m in a.members(max_depth=None) if isinstance(m, zarr.Array))
+    with zarr.config.set({"array.write_empty_chunks": True}):
+        b = zarr.open_group(str(theirs), mode="r+")
+        for name in names:
+            b[name][:] = a[name][:]
+    assert files(theirs).keys() == mine.keys()
+    for key, blob in files(theirs).items():
+        assert mine[key] == blob, key
+
+    name = "radar/points"
+    rows = np.asarray(a[name][0:3])
+    rows[1] = 0
+    writer = ArrayFileWriter(ours, name)
+    writer.write_file(0, [writer.encode_chunk(rows[0]), writer.empty_chunk(), writer.encode_chunk(rows[2])])
+    with zarr.config.set({"array.write_empty_chunks": True}):
+        zarr.open_group(str(theirs), mode="r+")[name][0:3] = rows
+    file = f"{name}/c/0/0/0"
+    assert files(ours)[file] == files(theirs)[file]
+    np.testing.assert_array_equal(zarr.open_group(str(ours), mode="r")[name][0:3], rows)
 
 
 # --------------------------------------------------------------------------- the other stack

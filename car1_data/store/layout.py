@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import os
 import threading
+import uuid
 import warnings
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -110,7 +111,8 @@ def store_arrays(radar_capacity: int, box_capacity: int, jpeg_capacity: int) -> 
         ArraySpec("camera/timestamp", (n_cam,), "int64", ("sample", "camera"), UNIX_MICROSECONDS, "timestamp of each image"),
         ArraySpec("radar/points", (radar_capacity, len(RADAR_POINT_COLUMNS)), "float32", ("sample", "point", "column"),
                   "see column_units", "accumulated radar points; rows >= radar/count are 0", "ref",
-                  columns=tuple(RADAR_POINT_UNITS.items()), per_sample=True),
+                  columns=tuple(RADAR_POINT_UNITS.items()), per_sample=True,
+                  compress_level=1),  # level 3: 2.4x the encode time for 2% fewer bytes (bench_prepare)
         ArraySpec("radar/count", (), "int32", ("sample",), one, "number of valid rows in radar/points"),
         ArraySpec("radar/sweeps", (n_radar,), "uint8", ("sample", "radar"), one,
                   "sweeps accumulated per radar (attrs car1.radar_order)"),
@@ -427,6 +429,88 @@ class ArrayReader:
 
     def whole(self) -> np.ndarray:
         return self.rows(0, self.shape[0])
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def write_store_file(path: Path, buffers: list) -> None:
+    """One store file written whole: into a temporary sibling ``NAME.<hex>.partial`` (the
+    name zarr-python gives its own, which prepare clears before it writes a shard again),
+    renamed into place, so a file is either absent or whole."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.{uuid.uuid4().hex}.partial")
+    try:
+        with open(tmp, "wb") as f:
+            f.writelines(buffers)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+class ArrayFileWriter:
+    """The files of one store array encoded by car1, byte for byte what zarr-python writes
+    for the same rows (tests/test_store_tools.py compares them) from the codecs in the
+    array's zarr.json: each chunk bytes (little endian) -> zstd -> crc32c; a shard is its
+    one-row chunks in row order, then the index (offset, nbytes as uint64 little endian per
+    chunk; rows past the array's end unwritten) and the index's CRC32C. Why not zarr-python:
+    its write of one shard (asyncio, a codec pipeline per inner chunk, copies of every row)
+    cost prepare more per sample than preparing the sample's radar (docs/benchmarks.md,
+    bench_prepare). Prepare encodes each per-sample row as soon as it is made and keeps only
+    the encoded chunks; a file is written once, whole (``write_store_file``)."""
+
+    def __init__(self, store_path: str | Path, name: str):
+        import google_crc32c
+        from numcodecs import Zstd
+
+        self.path = Path(store_path) / name
+        meta = json.loads((self.path / "zarr.json").read_text())
+        self.sharded, file_shape = parse_layout(meta)  # LayoutNotHandled: not a layout car1 writes
+        codecs = meta["codecs"][0]["configuration"]["codecs"] if self.sharded else meta["codecs"]
+        zstd = codecs[1].get("configuration") or {}
+        self.shape = tuple(meta["shape"])
+        self.dtype = np.dtype(meta["data_type"]).newbyteorder("<")
+        self.fill = meta.get("fill_value", 0)
+        self.rows_per_file = file_shape[0]
+        self._zstd = Zstd(level=int(zstd.get("level", 0)), checksum=bool(zstd.get("checksum", False)))
+        self._crc32c = google_crc32c.value
+        self._empty_chunk: bytes | None = None
+
+    def _checked(self, buffer: bytes) -> list[bytes]:
+        return [buffer, self._crc32c(buffer).to_bytes(4, "little")]
+
+    def encode_chunk(self, rows: np.ndarray) -> bytes:
+        """One chunk: a per-sample array's row (sample shape) or a small array's whole file
+        (rows_per_file rows). Returns zstd(bytes) + CRC32C."""
+        data = np.ascontiguousarray(rows, dtype=self.dtype)
+        if data.shape not in (self.shape[1:], (self.rows_per_file, *self.shape[1:])):
+            raise ValueError(f"{self.path}: a chunk of shape {data.shape}, the array's rows are {self.shape[1:]}")
+        return b"".join(self._checked(self._zstd.encode(data)))
+
+    def empty_chunk(self) -> bytes:
+        """The encoded chunk of a row of fill values (a skipped sample's), encoded once."""
+        if self._empty_chunk is None:
+            self._empty_chunk = self.encode_chunk(np.full(self.shape[1:], self.fill, dtype=self.dtype))
+        return self._empty_chunk
+
+    def write_file(self, k: int, chunks: list[bytes]) -> None:
+        """File k: one encoded chunk (a small array) or the encoded rows of shard k in order
+        (those inside the array; the rest of the shard stays unwritten, as zarr-python leaves it)."""
+        file = array_file(self.path, len(self.shape), k)
+        rows = min(self.rows_per_file, self.shape[0] - k * self.rows_per_file)
+        if not self.sharded:
+            if len(chunks) != 1:
+                raise ValueError(f"{file}: one chunk per file, got {len(chunks)}")
+            write_store_file(file, chunks)
+            return
+        if len(chunks) != rows:
+            raise ValueError(f"{file}: shard {k} holds {rows} rows, got {len(chunks)} chunks")
+        index = np.full((self.rows_per_file, 2), _EMPTY, dtype="<u8")
+        sizes = np.array([len(c) for c in chunks], dtype="<u8")
+        index[:rows, 0] = np.cumsum(sizes) - sizes
+        index[:rows, 1] = sizes
+        write_store_file(file, [*chunks, *self._checked(index.tobytes())])
 
 
 def read_whole_array(store_path: str | Path, name: str) -> np.ndarray:

@@ -58,6 +58,7 @@ from car1_data.nuscenes.radar_pcd import RadarPcdError
 from car1_data.store.layout import (
     GRIDS_STORED,
     SCHEMA_VERSION,
+    ArrayFileWriter,
     ArrayReader,
     ArraySpec,
     array_file,
@@ -264,19 +265,27 @@ def write_shard(shard: int, start: int, samples: list[SampleInfo], options: Prep
     """Prepare ``samples`` (rows start..start+len) and write them as whole shards, then the
     shard's marker. Returns the marker's content.
 
+    Each per-sample array's row is encoded (zstd, CRC32C) as soon as its sample is made and
+    only the encoded chunks are kept; the small arrays are gathered whole. Every file is
+    then written once, whole (``ArrayFileWriter``: the bytes zarr-python would write).
+
     A marker from an earlier attempt is removed first: a marker is only ever newer than
     every shard file it vouches for (what resuming and finalising rely on)."""
-    import zarr
-
     marker_path = Path(layout.progress_dir) / f"shard-{shard:06d}.json"
     marker_path.unlink(missing_ok=True)
     specs = layout.specs()
-    for spec in specs:  # an earlier attempt's file (perhaps damaged: zarr would read it to merge
-        # into) and the temporary files of a writer killed mid-write (zarr writes NAME.<hex>.partial)
+    writers = {spec.name: ArrayFileWriter(layout.path, spec.name) for spec in specs}
+    for spec in specs:  # an earlier attempt's file (perhaps damaged) and the temporary files of a
+        # writer killed mid-write (NAME.<hex>.partial, as write_store_file and zarr-python name them)
         file = array_file(Path(layout.path) / spec.name, 1 + len(spec.sample_shape), shard)
         for stale in [file, *file.parent.glob(f"{file.name}.*.partial")]:
             stale.unlink(missing_ok=True)
-    rows = {spec.name: np.zeros((len(samples), *spec.sample_shape), dtype=spec.dtype) for spec in specs}
+    per_sample = [spec for spec in specs if writers[spec.name].sharded]
+    # the small arrays: one chunk of a whole shard's rows (past the array's end: fill, as zarr pads it)
+    small = {spec.name: np.zeros((writers[spec.name].rows_per_file, *spec.sample_shape), dtype=spec.dtype)
+             for spec in specs if not writers[spec.name].sharded}
+    chunks: dict[str, list[bytes]] = {spec.name: [] for spec in per_sample}
+    nonzero_rows = dict.fromkeys(writers, 0)  # rows not all zero: the chunks a sharded file must index
     skipped = []
     radar_points = 0
     for k, sample in enumerate(samples):
@@ -287,18 +296,23 @@ def write_shard(shard: int, start: int, samples: list[SampleInfo], options: Prep
                 raise SampleError(sample.token, str(err)) from None
             skipped.append({"token": sample.token, "index": start + k, "error": str(err)})
             row = {"sample/token": encode_token(sample.token), "sample/timestamp": np.int64(sample.timestamp)}
-        for name, value in row.items():
-            rows[name][k] = value
+        for name, block in small.items():
+            if name in row:
+                block[k] = row[name]
+        for spec in per_sample:
+            writer = writers[spec.name]
+            chunk = writer.encode_chunk(row[spec.name]) if spec.name in row else writer.empty_chunk()
+            chunks[spec.name].append(chunk)
+            nonzero_rows[spec.name] += chunk != writer.empty_chunk()  # zstd is lossless: equal bytes, equal rows
         radar_points += int(row.get("radar/count", 0))
         if _TICKS is not None:
             _TICKS.put(1)
-    # every file written, all-zero ones too (zarr skips those by default): a missing file is then damage
-    with zarr.config.set({"array.write_empty_chunks": True}):
-        group = zarr.open_group(layout.path, mode="r+")
-        for spec in specs:
-            group[spec.name][start : start + len(samples)] = rows[spec.name]
-    # how many rows of each array are not all zero: the chunks a sharded file must index
-    nonzero_rows = {spec.name: int(rows[spec.name].reshape(len(samples), -1).any(axis=1).sum()) for spec in specs}
+    for name, block in small.items():
+        nonzero_rows[name] = int(block[: len(samples)].reshape(len(samples), -1).any(axis=1).sum())
+        chunks[name] = [writers[name].encode_chunk(block)]
+    # every file written, all-zero ones too (zarr-python would skip those by default): a missing file is then damage
+    for name, writer in writers.items():
+        writer.write_file(shard, chunks[name])
     marker = {"shard": shard, "start": start, "samples": len(samples), "skipped": skipped, "radar_points": radar_points,
               "options_hash": options.options_hash(), "nonzero_rows": nonzero_rows}
     _write_json_atomic(marker_path, marker)
