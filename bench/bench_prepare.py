@@ -49,6 +49,7 @@ REAL_VERSION = "v1.0-mini"
 REAL_SIZES = (10, 25, 40)  # samples of the real slice's val split (key frames only)
 SYNTH_SIZES = (12, 30, 48)  # samples of the synthetic world (4 scenes x 12 key frames, 7 sweeps)
 SYNTH_SWEEPS = 7
+REPEATS, DEVKIT_REPEATS = 3, 2  # tries of each size; the fastest counts (the machine is shared)
 IMAGE_SIZE = (1000, 562)  # the baseline's resize: 0.625 of 1600x900, rounded
 IMAGE_FORMATS = ("original", "jpeg")
 JPEG_QUALITY = 95
@@ -301,11 +302,14 @@ def image_seconds_per_sample(dataroot: Path, version: str, split: str, limit: in
     from car1_data.nuscenes.index import build_index
 
     index = build_index(dataroot, version, split, radar_sweeps=1, limit=limit, progress=False)
-    started = time.perf_counter()
-    for sample in index.samples:
-        for cam in sample.cameras:
-            stored_jpeg(cam.path, (cam.width, cam.height), image_format, 0.625, JPEG_QUALITY)
-    return (time.perf_counter() - started) / len(index)
+    tries = []
+    for _ in range(2):  # the faster of two (the machine is shared)
+        started = time.perf_counter()
+        for sample in index.samples:
+            for cam in sample.cameras:
+                stored_jpeg(cam.path, (cam.width, cam.height), image_format, 0.625, JPEG_QUALITY)
+        tries.append((time.perf_counter() - started) / len(index))
+    return min(tries)
 
 
 def warm_file_cache(dataroot: Path) -> None:
@@ -323,23 +327,33 @@ def compare(name: str, dataroot: Path, version: str, split: str, sizes: tuple[in
     one after the other; a line fitted per contender."""
     warm_file_cache(dataroot)
     result = {"name": name, "sizes": list(sizes), "sweeps": sweeps, "devkit": [], "formats": {}}
-    for n in sizes:
-        base = devkit_prepare(dataroot, version, split, n, sweeps, work / f"{name}-devkit-{n}")
-        assert base["samples"] == n, (base, n)
-        base["bytes"] = directory_bytes(Path(work / f"{name}-devkit-{n}" / f"{split}.zarr"))
-        result["devkit"].append(base)
+    # a first, untimed run of each contender: imports and first calls would otherwise land on the smallest size
+    devkit_prepare(dataroot, version, split, 2, sweeps, work / f"{name}-devkit-warm")
     for image_format in IMAGE_FORMATS:
-        runs = []
+        car1_prepare(dataroot, version, split, 2, sweeps, work / f"{name}-car1-{image_format}-warm", missing_sweeps,
+                     image_format)
+    runs = {contender: {n: [] for n in sizes} for contender in ("devkit", *IMAGE_FORMATS)}
+    for repeat in range(REPEATS):  # each size again after the others: a burst of load on the machine hits one try
         for n in sizes:
-            ours = car1_prepare(dataroot, version, split, n, sweeps, work / f"{name}-car1-{image_format}-{n}",
-                                missing_sweeps, image_format)
-            assert ours["samples"] == n, (ours, n)
-            runs.append(ours)
+            if repeat < DEVKIT_REPEATS:
+                base = devkit_prepare(dataroot, version, split, n, sweeps, work / f"{name}-devkit-{n}-{repeat}")
+                assert base["samples"] == n, (base, n)
+                base["bytes"] = directory_bytes(Path(work / f"{name}-devkit-{n}-{repeat}" / f"{split}.zarr"))
+                runs["devkit"][n].append(base)
+            for image_format in IMAGE_FORMATS:
+                ours = car1_prepare(dataroot, version, split, n, sweeps, work / f"{name}-car1-{image_format}-{n}-{repeat}",
+                                    missing_sweeps, image_format)
+                assert ours["samples"] == n, (ours, n)
+                runs[image_format][n].append(ours)
+    fastest = {c: [min(runs[c][n], key=lambda r: r["seconds"]) for n in sizes] for c in runs}  # best of the tries
+    result["devkit"] = fastest["devkit"]
+    for image_format in IMAGE_FORMATS:
         result["formats"][image_format] = {
-            "runs": runs,
+            "runs": fastest[image_format],
             "image_seconds": image_seconds_per_sample(dataroot, version, split, max(sizes), image_format),
         }
-        result.setdefault("dataroot_per_sample", dataroot_bytes_per_sample(runs[-1]["path"], dataroot, version, sweeps))
+        result.setdefault("dataroot_per_sample", dataroot_bytes_per_sample(fastest[image_format][-1]["path"], dataroot,
+                                                                           version, sweeps))
     return result
 
 
@@ -424,7 +438,7 @@ def main() -> list[dict]:
         "",
         f"`bench/bench_prepare.py`: one worker each, the same samples, files pre-read into the page cache; each contender "
         f"end to end (devkit or tables opened, index, every array computed, whole shards written, store finalised) at "
-        f"several sizes, one after the other in one run, and a least-squares line through (samples, seconds): its slope is "
+        f"several sizes, one after the other in one run (the fastest of {REPEATS} tries per size, {DEVKIT_REPEATS} for the devkit), and a least-squares line through (samples, seconds): its slope is "
         f"the cost per sample, its intercept the fixed cost. Baseline: `RadarPointCloud.from_file_multisweep` (filters "
         f"disabled) + velocities rotated by hand, `nusc.get_box` moved into ref, full-size `cv2.imread` + `cv2.resize` + "
         f"encode, labels by matplotlib point-in-polygon over each vehicle footprint's bounding box, shards written through "

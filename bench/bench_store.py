@@ -2,6 +2,7 @@
 loader's per-sample reads, and what storing radar/features would cost.
 
     .venv/bin/python -m bench.bench_store [--samples 2048] [--repeats 5]
+    .venv/bin/python -m bench.bench_store --readers --pythons .venv/bin/python .venv-np2/bin/python
 
 1. Two synthetic stores of ``--samples`` samples (random data, tiny JPEGs, 1-sweep radar
    capacity, 32 samples per shard), written through ``create_store`` with the same specs:
@@ -15,12 +16,21 @@ loader's per-sample reads, and what storing radar/features would cost.
    with a features array beside them: bytes per sample, and reading the stored features
    against encoding them from the points (``encode_radar_features``).
 
+3. ``--readers``: car1's reader (``ArrayReader``) against plain zarr-python on one store as
+   prepare writes it, read by each of ``--pythons`` in turn (each its own zarr version, the
+   same files): the loader's per-sample reads, every small array whole (``StoreTables``),
+   every per-sample array whole (``inspect --verify``); each reader opened once, its second
+   pass on: the loader's steady state. Values checked equal. Own section, store_reader.
+
 Best of ``--repeats`` (one run where a run takes over 30 s); writes its section of docs/benchmarks.md.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from dataclasses import replace
@@ -32,7 +42,8 @@ import numpy as np
 from bench.report import machine_line, write_section
 from car1_data.conventions import CAMERA_ORDER, RADAR_FEATURE_NAMES, RADAR_POINT_COLUMNS
 from car1_data.nuscenes.radar_accumulate import encode_radar_features
-from car1_data.store.layout import SCHEMA_VERSION, ArraySpec, ArrayReader, ProcessReaders, StoreTables, create_store, encode_token, store_arrays
+from car1_data.store.layout import (SCHEMA_VERSION, ArraySpec, ArrayReader, ProcessReaders, StoreTables, create_store,
+                                    encode_token, read_whole_array, store_arrays)
 
 PER_SHARD = 32
 RADAR_CAPACITY, BOX_CAPACITY, JPEG_CAPACITY = 625, 64, 4096
@@ -149,6 +160,85 @@ def measure_layout(path: Path, small: list[str], repeats: int) -> dict:
     }
 
 
+# --------------------------------------------------------------------------- car1's reader against zarr-python
+
+PER_SAMPLE_READS = ("camera/jpeg", "radar/points", "bev/visibility_200", "bev/visibility_256")
+
+
+def measure_readers(path: Path, repeats: int) -> dict:
+    """Seconds of car1's reader and of zarr-python (this interpreter's) on the store at ``path``."""
+    import zarr
+
+    group = zarr.open_group(str(path), mode="r")
+    names = sorted(n for n, m in group.members(max_depth=None) if isinstance(m, zarr.Array))
+    small = [n for n in names if not ArrayReader(path, n).sharded]
+    per_sample = [n for n in names if n not in small]
+    count = group["sample/valid"].shape[0]
+    rows = [int(r) for r in np.random.default_rng(1).choice(count, min(256, count), replace=False)]
+    readers = ProcessReaders(str(path))
+    arrays = {name: zarr.open_array(str(path / name), mode="r") for name in PER_SAMPLE_READS}
+    for name in PER_SAMPLE_READS:  # the same values, read both ways
+        np.testing.assert_array_equal(readers.reader(name).row(rows[0]), arrays[name][rows[0]])
+    np.testing.assert_array_equal(read_whole_array(path, "radar/points"), group["radar/points"][:])
+
+    def car1_rows():
+        for row in rows:
+            for name in PER_SAMPLE_READS:
+                readers.reader(name).row(row)
+
+    def zarr_rows():
+        for row in rows:
+            for name in PER_SAMPLE_READS:
+                arrays[name][row]
+
+    whole = {"car1": lambda names: [read_whole_array(path, n) for n in names],
+             "zarr": lambda names: [zarr.open_group(str(path), mode="r")[n][:] for n in names]}
+    return {
+        "zarr": zarr.__version__, "numpy": np.__version__, "python": sys.version.split()[0],
+        "rows_car1": best(car1_rows, repeats + 1) / len(rows), "rows_zarr": best(zarr_rows, repeats + 1) / len(rows),
+        "small_car1": best(lambda: whole["car1"](small), repeats), "small_zarr": best(lambda: whole["zarr"](small), repeats),
+        "columns_car1": best(lambda: whole["car1"](per_sample), repeats),
+        "columns_zarr": best(lambda: whole["zarr"](per_sample), repeats),
+        "small": len(small), "per_sample": len(per_sample),
+    }
+
+
+def readers_section(samples: int, repeats: int, pythons: list[str]) -> str:
+    """One store, read by each interpreter of ``pythons`` (``--measure-readers``), one table."""
+    root = Path(tempfile.mkdtemp(prefix="car1_bench_store_readers_"))
+    try:
+        path = build_store(root / "store.zarr", samples, store_arrays(RADAR_CAPACITY, BOX_CAPACITY, JPEG_CAPACITY))
+        results = []
+        for python in pythons:
+            done = subprocess.run([python, "-m", "bench.bench_store", "--measure-readers", str(path), "--repeats",
+                                   str(repeats)], capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
+            if done.returncode != 0:
+                raise SystemExit(f"{python}: --measure-readers failed:\n{done.stderr[-2000:]}")
+            results.append(json.loads(done.stdout.strip().splitlines()[-1]))
+            print(results[-1], flush=True)
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+    measures = [("loader reads per sample: JPEGs, radar, 2 BEV maps (ms)", "rows", 1e3),
+                (f"every small array whole, {results[0]['small']} arrays (s)", "small", 1.0),
+                (f"every per-sample array whole, {results[0]['per_sample']} arrays (s)", "columns", 1.0)]
+    head = "| measure | " + " | ".join(f"zarr-python {r['zarr']} | car1 reader | zarr / car1" for r in results) + " |"
+    lines = [head, "| --- |" + " --- | --- | --- |" * len(results)]
+    for label, key, scale in measures:
+        lines.append(f"| {label} | " + " | ".join(
+            f"{r[key + '_zarr'] * scale:.3g} | {r[key + '_car1'] * scale:.3g} | {r[key + '_zarr'] / r[key + '_car1']:.1f}x"
+            for r in results) + " |")
+    stacks = "; ".join(f"zarr {r['zarr']} with numpy {r['numpy']}, Python {r['python']}" for r in results)
+    return (
+        "## The loader's store reads: car1's reader against zarr-python\n\n"
+        f"`bench/bench_store.py --readers`: one synthetic store of {samples} samples as prepare writes it ({PER_SHARD} "
+        f"samples per shard, per-sample arrays one sample per inner chunk), read by car1's `ArrayReader` and by plain "
+        f"zarr-python on each stack in turn ({stacks}), the same files in one run. Each reader opened once; best of "
+        f"{repeats + 1} passes over {min(256, samples)} random samples for the per-sample reads (the loader's steady state: car1 caches "
+        f"shard indexes, zarr-python reads the index with each chunk), best of {repeats} for the whole arrays "
+        f"(`StoreTables`, `inspect --verify`). Values checked equal. {machine_line()}.\n\n" + "\n".join(lines) + "\n"
+    )
+
+
 # --------------------------------------------------------------------------- radar/features
 
 
@@ -185,7 +275,7 @@ def features_cost(points: list[np.ndarray], capacity: int, root: Path, repeats: 
 
     specs = (
         ArraySpec("radar/points", (capacity, len(RADAR_POINT_COLUMNS)), "float32", ("sample", "point", "column"), "1", "points",
-                  per_sample=True),
+                  per_sample=True, compress_level=1),  # as store_arrays has it
         ArraySpec("radar/features", (capacity, len(RADAR_FEATURE_NAMES)), "float32", ("sample", "point", "feature"), "1",
                   "features", per_sample=True),
     )
@@ -227,7 +317,18 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=2048)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--real-samples", type=int, default=35)
+    parser.add_argument("--readers", action="store_true", help="only car1's reader against zarr-python (section store_reader)")
+    parser.add_argument("--pythons", nargs="+", default=[sys.executable], help="with --readers: the interpreters to read with")
+    parser.add_argument("--measure-readers", type=Path, help=argparse.SUPPRESS)  # one interpreter's figures, as JSON
     args = parser.parse_args()
+    if args.measure_readers:
+        print(json.dumps(measure_readers(args.measure_readers, args.repeats)))
+        return
+    if args.readers:
+        section = readers_section(args.samples, args.repeats, args.pythons)
+        print(section)
+        write_section("store_reader", section)
+        return
     root = Path(tempfile.mkdtemp(prefix="car1_bench_store_"))
     try:
         after_specs = store_arrays(RADAR_CAPACITY, BOX_CAPACITY, JPEG_CAPACITY)
@@ -275,7 +376,7 @@ def main() -> None:
     if features:
         table += (
             "\n### radar/features: store or encode\n\n"
-            "Radar points as prepare stores them (per-sample shards, zstd 3) with CaR1's 42 features beside them; "
+            "Radar points as prepare stores them (per-sample shards, zstd 1) with CaR1's 42 features beside them (zstd 3); "
             "reading the stored features (car1's reader, warm shard index) against encoding them from the points "
             "the loader has already read (`encode_radar_features`).\n\n"
             "| radar | samples | points / sample | radar/points kB / sample | radar/features kB / sample | "

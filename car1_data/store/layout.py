@@ -1,5 +1,5 @@
-"""The prepared store: one zarr v3 group per split, its layout (``store_arrays``) and its
-reading (``ArrayReader``, ``StoreTables``).
+"""The prepared store: one zarr v3 group per split, its layout (``store_arrays``), its
+writing (``ArrayFileWriter``) and its reading (``ArrayReader``, ``StoreTables``).
 
 Layout. Every array has the samples on axis 0 and named dimensions (zarr v3
 ``dimension_names``: ``xarray.open_zarr(store, group="boxes")`` opens a group as one Dataset).
@@ -12,7 +12,8 @@ Two chunk layouts, both plain zarr v3 (bytes -> zstd -> crc32c per chunk):
   samples with one sample per inner chunk, so the loader reads one sample with one pread.
 
 A shard (or small chunk) is one file, written whole by one prepare worker; every file is
-written even when all zero (``write_empty_chunks``), so a missing file is damage. Array
+written even when all zero (as zarr-python's ``write_empty_chunks``), so a missing file is
+damage. Prepare encodes the files itself (``ArrayFileWriter``), the bytes zarr-python writes. Array
 attributes carry CF-style ``units``, ``long_name`` and ``frame``, and per-column names and
 units where the last axis holds different quantities. ``attrs["car1"]`` describes the rest.
 docs/cache-format.md documents each array; tests/test_cache_format_doc.py keeps the two in step.
