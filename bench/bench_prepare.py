@@ -46,8 +46,9 @@ from car1_data.store.layout import GRIDS_STORED, create_store, encode_token, sto
 REPO = Path(__file__).resolve().parents[1]
 REAL_DATAROOT = (REPO / ".." / "shared" / "nuscenes-real").resolve()
 REAL_VERSION = "v1.0-mini"
-REAL_SIZES = (10, 25, 40)  # samples of the real slice's val split (key frames only)
-SYNTH_SIZES = (12, 30, 48)  # samples of the synthetic world (4 scenes x 12 key frames, 7 sweeps)
+# whole shards of 32 at every size, so a shard's own costs count per sample as they do at scale
+REAL_SIZES = (32, 64)  # samples of the real slice's val split (key frames only; 81 there)
+SYNTH_SIZES = (32, 64)  # samples of the synthetic world (4 scenes x 16 key frames, 7 sweeps)
 SYNTH_SWEEPS = 7
 REPEATS, DEVKIT_REPEATS = 3, 2  # tries of each size; the fastest counts (the machine is shared)
 IMAGE_SIZE = (1000, 562)  # the baseline's resize: 0.625 of 1600x900, rounded
@@ -336,14 +337,18 @@ def compare(name: str, dataroot: Path, version: str, split: str, sizes: tuple[in
     for repeat in range(REPEATS):  # each size again after the others: a burst of load on the machine hits one try
         for n in sizes:
             if repeat < DEVKIT_REPEATS:
-                base = devkit_prepare(dataroot, version, split, n, sweeps, work / f"{name}-devkit-{n}-{repeat}")
+                out = work / f"{name}-devkit-{n}-{repeat}"
+                base = devkit_prepare(dataroot, version, split, n, sweeps, out)
                 assert base["samples"] == n, (base, n)
-                base["bytes"] = directory_bytes(Path(work / f"{name}-devkit-{n}-{repeat}" / f"{split}.zarr"))
+                base["bytes"] = directory_bytes(out / f"{split}.zarr")
+                shutil.rmtree(out)  # disk is shared
                 runs["devkit"][n].append(base)
             for image_format in IMAGE_FORMATS:
-                ours = car1_prepare(dataroot, version, split, n, sweeps, work / f"{name}-car1-{image_format}-{n}-{repeat}",
-                                    missing_sweeps, image_format)
+                out = work / f"{name}-car1-{image_format}-{n}-{repeat}"
+                ours = car1_prepare(dataroot, version, split, n, sweeps, out, missing_sweeps, image_format)
                 assert ours["samples"] == n, (ours, n)
+                if repeat or n != max(sizes):  # one store of the largest size kept, for its tokens
+                    shutil.rmtree(out)
                 runs[image_format][n].append(ours)
     fastest = {c: [min(runs[c][n], key=lambda r: r["seconds"]) for n in sizes] for c in runs}  # best of the tries
     result["devkit"] = fastest["devkit"]
@@ -352,25 +357,24 @@ def compare(name: str, dataroot: Path, version: str, split: str, sizes: tuple[in
             "runs": fastest[image_format],
             "image_seconds": image_seconds_per_sample(dataroot, version, split, max(sizes), image_format),
         }
-        result.setdefault("dataroot_per_sample", dataroot_bytes_per_sample(fastest[image_format][-1]["path"], dataroot,
-                                                                           version, sweeps))
+        result.setdefault("dataroot_per_sample", dataroot_bytes_per_sample(runs[image_format][max(sizes)][0]["path"],
+                                                                           dataroot, version, sweeps))
     return result
 
 
 def summarise(result: dict) -> dict:
-    """Per contender: slope (s/sample), intercept (s); car1's in-process prepare_sample and
-    encode + write per sample (over every run)."""
+    """Per contender: slope (s/sample), intercept (s); the slopes of car1's in-process
+    prepare_sample and encode + write seconds."""
     sizes = result["sizes"]
     devkit = fit_line(sizes, [r["seconds"] for r in result["devkit"]])
     out = {"devkit": devkit, "devkit_open": result["devkit"][-1]["open_seconds"],
            "devkit_store_per_sample": result["devkit"][-1]["bytes"] / sizes[-1], "formats": {}}
     for image_format, f in result["formats"].items():
         runs = f["runs"]
-        total = sum(r["samples"] for r in runs)
         out["formats"][image_format] = {
             "line": fit_line(sizes, [r["seconds"] for r in runs]),
-            "prepare_sample": sum(r["prepare_sample"] for r in runs) / total,
-            "encode_write": sum(r["encode_write"] for r in runs) / total,
+            "prepare_sample": fit_line(sizes, [r["prepare_sample"] for r in runs])[0],
+            "encode_write": fit_line(sizes, [r["encode_write"] for r in runs])[0],
             "image": f["image_seconds"],
             "end_to_end_ratio": (result["devkit"][-1]["seconds"] / runs[-1]["seconds"]),
             "store_per_sample": runs[-1]["bytes"] / runs[-1]["samples"],
@@ -398,7 +402,7 @@ def table_lines(results: list[dict]) -> list[str]:
 
 
 def make_synthetic_world(out: Path) -> Path | None:
-    command = [str(Path(sys.executable).parent / "car1"), "synth", "--out", str(out), "--scenes", "4", "--samples", "12",
+    command = [str(Path(sys.executable).parent / "car1"), "synth", "--out", str(out), "--scenes", "4", "--samples", "16",
                "--val-scenes", "1"]
     try:
         done = subprocess.run(command, capture_output=True, text=True, timeout=900)
@@ -412,7 +416,7 @@ def main() -> list[dict]:
     parser.add_argument("--json", type=Path, help="also write the raw results here")
     parser.add_argument("--before", type=Path, help="raw results (--json) of an earlier run, shown as a second table")
     parser.add_argument("--before-label", default="before", help="what the earlier run was (a commit)")
-    parser.add_argument("--synth-world", type=Path, help="an existing `car1 synth --scenes 4 --samples 12` world")
+    parser.add_argument("--synth-world", type=Path, help="an existing `car1 synth --scenes 4 --samples 16 --val-scenes 1` world")
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="car1-bench-prepare-"))
     results, notes = [], []
@@ -447,10 +451,10 @@ def main() -> list[dict]:
         *table_lines(results),
         "",
         "`prepare_sample` ms: car1's own work per sample (every array's row of one sample: images, radar accumulation, "
-        "boxes, labels), timed inside the same runs; in brackets the 6 camera images alone (timed alone, same samples: "
+        "boxes, labels), timed inside the same runs (its slope over the sizes); in brackets the 6 camera images alone (timed alone, same samples: "
         "for `original` reading each file and checking its header, for `jpeg` libjpeg-turbo's DCT-scaled decode to 5/8 "
-        "and a q95 4:2:0 encode). Encode + write ms: the rest of `write_shard` per sample (zstd + CRC32C of every chunk, "
-        "shard index, files written). slope / `prepare_sample`: what a sample costs end to end against its own work "
+        "and a q95 4:2:0 encode). Encode + write ms: the slope of the rest of `write_shard` (zstd + CRC32C of every "
+        "chunk, shard index, files written). slope / `prepare_sample`: what a sample costs end to end against its own work "
         "(goal: within 1.5x); the rest of the slope beyond these two is the index and progress per sample.",
         "",
         "| data | car1 --image-format | car1 store MB/sample | devkit store MB/sample | dataroot MB/sample | store / dataroot |",

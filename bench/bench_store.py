@@ -228,6 +228,9 @@ def readers_section(samples: int, repeats: int, pythons: list[str]) -> str:
             f"{r[key + '_zarr'] * scale:.3g} | {r[key + '_car1'] * scale:.3g} | {r[key + '_zarr'] / r[key + '_car1']:.1f}x"
             for r in results) + " |")
     stacks = "; ".join(f"zarr {r['zarr']} with numpy {r['numpy']}, Python {r['python']}" for r in results)
+    newest = max(results, key=lambda r: tuple(int(v) for v in r["zarr"].split(".")[:3] if v.isdigit()))
+    verdict = "; ".join(f"{label.split(' (')[0]}: " + ("car1's reader" if newest[key + "_zarr"] > newest[key + "_car1"]
+                                                      else "zarr-python") for label, key, _ in measures)
     return (
         "## The loader's store reads: car1's reader against zarr-python\n\n"
         f"`bench/bench_store.py --readers`: one synthetic store of {samples} samples as prepare writes it ({PER_SHARD} "
@@ -235,7 +238,8 @@ def readers_section(samples: int, repeats: int, pythons: list[str]) -> str:
         f"zarr-python on each stack in turn ({stacks}), the same files in one run. Each reader opened once; best of "
         f"{repeats + 1} passes over {min(256, samples)} random samples for the per-sample reads (the loader's steady state: car1 caches "
         f"shard indexes, zarr-python reads the index with each chunk), best of {repeats} for the whole arrays "
-        f"(`StoreTables`, `inspect --verify`). Values checked equal. {machine_line()}.\n\n" + "\n".join(lines) + "\n"
+        f"(`StoreTables`, `inspect --verify`). Values checked equal. {machine_line()}.\n\n" + "\n".join(lines) + "\n\n"
+        f"Faster with the newest zarr measured ({newest['zarr']}): {verdict}.\n"
     )
 
 
