@@ -3,8 +3,8 @@ run, then the rule applied to their figures.
 
     .venv/bin/python -m bench.bench_image_format [--samples 24] [--rounds 1]
 
-The rule (issue 13): the format with the faster prepare (samples/s per worker, on every data
-set measured), provided its GPU-warp loader path stays at least 10x the devkit on-the-fly
+The rule (issue 13): the format with the faster prepare (samples per CPU second per worker,
+from bench_prepare's slope, on every data set measured), provided its GPU-warp loader path stays at least 10x the devkit on-the-fly
 loader on every data set; the ratio is taken at the same parallelism (in process vs in
 process, 2 worker processes vs 2, car1's 2 loader threads vs the devkit's 2 processes) and the
 best of those three counts. Writes its own section of docs/benchmarks.md; bench_prepare and
@@ -52,7 +52,7 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=24)
     parser.add_argument("--rounds", type=int, default=1)
     args = parser.parse_args()
-    prepare_results = bench_prepare.main()
+    prepare_results = bench_prepare.main([])
     loader_results = bench_loader.main(["--samples", str(args.samples), "--rounds", str(args.rounds), "--rss-epochs", "0"])
     chosen, why, rows = choose(prepare_results, loader_results)
     names = " / ".join(r["name"].split(" (")[0] for r in prepare_results)
@@ -64,7 +64,7 @@ def main() -> None:
         f"{GOAL:.0f}x the devkit on-the-fly loader on every data set (at the same parallelism, the best of in "
         f"process / 2 processes / 2 loader threads vs 2 processes). {machine_line()}.",
         "",
-        f"| format | prepare samples/s/worker ({names}) | GPU-warp loader vs devkit ({' / '.join(loader_results)}) | >= {GOAL:.0f}x |",
+        f"| format | prepare samples per CPU s per worker, 1 / slope ({names}) | GPU-warp loader vs devkit ({' / '.join(loader_results)}) | >= {GOAL:.0f}x |",
         "| --- | --- | --- | --- |",
         *rows,
         "",

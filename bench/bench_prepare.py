@@ -1,6 +1,6 @@
 """``car1 prepare`` against a straightforward nuscenes-devkit implementation of the same
 outputs, one worker each, on the same samples in one run, at several sizes: the time per
-sample (the slope of a line fitted to end-to-end time against samples) apart from the fixed
+sample (the slope of a line fitted to end-to-end CPU time against samples) apart from the fixed
 cost (its intercept: tables or devkit opened, index, store created, finalised); car1's slope
 against its own ``prepare_sample`` (image work included) measured inside the same runs; and
 bytes on disk per sample against the dataroot's.
@@ -190,11 +190,11 @@ def devkit_prepare(dataroot: Path, version: str, split: str, limit: int | None, 
     from nuscenes.utils.data_classes import RadarPointCloud
     from nuscenes.utils.splits import create_splits_scenes
 
-    started = time.perf_counter()
+    started = time.process_time()
     cv2.setNumThreads(1)
     RadarPointCloud.disable_filters()
     nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
-    opened = time.perf_counter()
+    opened = time.process_time()
     if split == "all":
         scene_names = [s["name"] for s in nusc.scene]
     else:
@@ -224,7 +224,7 @@ def devkit_prepare(dataroot: Path, version: str, split: str, limit: int | None, 
         rows = [devkit_sample(nusc, s, sweeps, categories, names, caps) for s in chunk]
         for spec in specs:
             group[spec.name][start : start + len(chunk)] = np.stack([np.asarray(r[spec.name], dtype=spec.dtype) for r in rows])
-    return {"samples": len(samples), "seconds": time.perf_counter() - started, "open_seconds": opened - started}
+    return {"samples": len(samples), "seconds": time.process_time() - started, "open_seconds": opened - started}
 
 
 # --------------------------------------------------------------------------- car1 and the comparison
@@ -240,22 +240,22 @@ def car1_prepare(dataroot: Path, version: str, split: str, limit: int | None, sw
 
     def timed(name, fn):
         def call(*args, **kwargs):
-            started = time.perf_counter()
+            started = time.process_time()
             try:
                 return fn(*args, **kwargs)
             finally:
-                inside[name] += time.perf_counter() - started
+                inside[name] += time.process_time() - started
         return call
 
     originals = prepare_module.prepare_sample, prepare_module.write_shard
     prepare_module.prepare_sample = timed("prepare_sample", originals[0])
     prepare_module.write_shard = timed("write_shard", originals[1])
     try:
-        started = time.perf_counter()
+        started = time.process_time()
         (summary,) = prepare(PrepareOptions(dataroot=str(dataroot), version=version, split=split, out=str(out),
                                             limit=limit, radar_sweeps=sweeps, missing_sweeps=missing_sweeps, workers=1,
                                             progress=False, image_format=image_format))
-        seconds = time.perf_counter() - started
+        seconds = time.process_time() - started
     finally:
         prepare_module.prepare_sample, prepare_module.write_shard = originals
     return {"samples": summary.samples, "seconds": seconds, "bytes": summary.bytes_on_disk, "path": summary.path,
@@ -305,11 +305,11 @@ def image_seconds_per_sample(dataroot: Path, version: str, split: str, limit: in
     index = build_index(dataroot, version, split, radar_sweeps=1, limit=limit, progress=False)
     tries = []
     for _ in range(2):  # the faster of two (the machine is shared)
-        started = time.perf_counter()
+        started = time.process_time()
         for sample in index.samples:
             for cam in sample.cameras:
                 stored_jpeg(cam.path, (cam.width, cam.height), image_format, 0.625, JPEG_QUALITY)
-        tries.append((time.perf_counter() - started) / len(index))
+        tries.append((time.process_time() - started) / len(index))
     return min(tries)
 
 
@@ -356,6 +356,8 @@ def compare(name: str, dataroot: Path, version: str, split: str, sizes: tuple[in
         result["formats"][image_format] = {
             "runs": fastest[image_format],
             "image_seconds": image_seconds_per_sample(dataroot, version, split, max(sizes), image_format),
+            # samples per CPU second per worker, from the slope (what bench_image_format ranks by)
+            "car1_rate": 1.0 / fit_line(sizes, [r["seconds"] for r in fastest[image_format]])[0],
         }
         result.setdefault("dataroot_per_sample", dataroot_bytes_per_sample(runs[image_format][max(sizes)][0]["path"],
                                                                            dataroot, version, sweeps))
@@ -384,7 +386,7 @@ def summarise(result: dict) -> dict:
 
 def table_lines(results: list[dict]) -> list[str]:
     lines = [
-        "| data | sizes | car1 --image-format | car1 ms/sample (slope) | car1 fixed s | devkit ms/sample | devkit fixed s | "
+        "| data | sizes | car1 --image-format | car1 CPU ms/sample (slope) | car1 fixed CPU s | devkit CPU ms/sample | devkit fixed CPU s | "
         "speed-up per sample | speed-up end to end (largest) | car1 `prepare_sample` ms (image work) | encode + write ms | "
         "slope / `prepare_sample` |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
@@ -411,13 +413,13 @@ def make_synthetic_world(out: Path) -> Path | None:
     return out if done.returncode == 0 else None
 
 
-def main() -> list[dict]:
+def main(argv: list[str] | None = None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", type=Path, help="also write the raw results here")
     parser.add_argument("--before", type=Path, help="raw results (--json) of an earlier run, shown as a second table")
     parser.add_argument("--before-label", default="before", help="what the earlier run was (a commit)")
     parser.add_argument("--synth-world", type=Path, help="an existing `car1 synth --scenes 4 --samples 16 --val-scenes 1` world")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     work = Path(tempfile.mkdtemp(prefix="car1-bench-prepare-"))
     results, notes = [], []
     try:
@@ -442,7 +444,7 @@ def main() -> list[dict]:
         "",
         f"`bench/bench_prepare.py`: one worker each, the same samples, files pre-read into the page cache; each contender "
         f"end to end (devkit or tables opened, index, every array computed, whole shards written, store finalised) at "
-        f"several sizes, one after the other in one run (the fastest of {REPEATS} tries per size, {DEVKIT_REPEATS} for the devkit), and a least-squares line through (samples, seconds): its slope is "
+        f"several sizes, one after the other in one run, timed in CPU seconds of this process (its threads included: what other jobs on the machine do barely counts; the fastest of {REPEATS} tries per size, {DEVKIT_REPEATS} for the devkit), and a least-squares line through (samples, CPU seconds): its slope is "
         f"the cost per sample, its intercept the fixed cost. Baseline: `RadarPointCloud.from_file_multisweep` (filters "
         f"disabled) + velocities rotated by hand, `nusc.get_box` moved into ref, full-size `cv2.imread` + `cv2.resize` + "
         f"encode, labels by matplotlib point-in-polygon over each vehicle footprint's bounding box, shards written through "
