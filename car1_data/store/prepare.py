@@ -27,6 +27,7 @@ import queue
 import shutil
 import time
 import uuid
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -58,6 +59,7 @@ from car1_data.nuscenes.radar_pcd import RadarPcdError
 from car1_data.store.layout import (
     GRIDS_STORED,
     SCHEMA_VERSION,
+    ArrayFileWriter,
     ArrayReader,
     ArraySpec,
     array_file,
@@ -260,23 +262,31 @@ def _init_worker(ticks) -> None:
     _TICKS = ticks
 
 
-def write_shard(shard: int, start: int, samples: list[SampleInfo], options: PrepareOptions, layout: StoreLayout) -> dict:
+def write_shard(shard: int, start: int, samples: Sequence[SampleInfo], options: PrepareOptions, layout: StoreLayout) -> dict:
     """Prepare ``samples`` (rows start..start+len) and write them as whole shards, then the
     shard's marker. Returns the marker's content.
 
+    Each per-sample array's row is encoded (zstd, CRC32C) as soon as its sample is made and
+    only the encoded chunks are kept; the small arrays are gathered whole. Every file is
+    then written once, whole (``ArrayFileWriter``: the bytes zarr-python would write).
+
     A marker from an earlier attempt is removed first: a marker is only ever newer than
     every shard file it vouches for (what resuming and finalising rely on)."""
-    import zarr
-
     marker_path = Path(layout.progress_dir) / f"shard-{shard:06d}.json"
     marker_path.unlink(missing_ok=True)
     specs = layout.specs()
-    for spec in specs:  # an earlier attempt's file (perhaps damaged: zarr would read it to merge
-        # into) and the temporary files of a writer killed mid-write (zarr writes NAME.<hex>.partial)
+    writers = {spec.name: ArrayFileWriter(layout.path, spec.name) for spec in specs}
+    for spec in specs:  # an earlier attempt's file (perhaps damaged) and the temporary files of a
+        # writer killed mid-write (NAME.<hex>.partial, as write_store_file and zarr-python name them)
         file = array_file(Path(layout.path) / spec.name, 1 + len(spec.sample_shape), shard)
         for stale in [file, *file.parent.glob(f"{file.name}.*.partial")]:
             stale.unlink(missing_ok=True)
-    rows = {spec.name: np.zeros((len(samples), *spec.sample_shape), dtype=spec.dtype) for spec in specs}
+    per_sample = [spec for spec in specs if writers[spec.name].sharded]
+    # the small arrays: one chunk of a whole shard's rows (past the array's end: fill, as zarr pads it)
+    small = {spec.name: np.zeros((writers[spec.name].rows_per_file, *spec.sample_shape), dtype=spec.dtype)
+             for spec in specs if not writers[spec.name].sharded}
+    chunks: dict[str, list[bytes]] = {spec.name: [] for spec in per_sample}
+    nonzero_rows = dict.fromkeys(writers, 0)  # rows not all zero: the chunks a sharded file must index
     skipped = []
     radar_points = 0
     for k, sample in enumerate(samples):
@@ -287,18 +297,23 @@ def write_shard(shard: int, start: int, samples: list[SampleInfo], options: Prep
                 raise SampleError(sample.token, str(err)) from None
             skipped.append({"token": sample.token, "index": start + k, "error": str(err)})
             row = {"sample/token": encode_token(sample.token), "sample/timestamp": np.int64(sample.timestamp)}
-        for name, value in row.items():
-            rows[name][k] = value
+        for name, block in small.items():
+            if name in row:
+                block[k] = row[name]
+        for spec in per_sample:
+            writer = writers[spec.name]
+            chunk = writer.encode_chunk(row[spec.name]) if spec.name in row else writer.empty_chunk()
+            chunks[spec.name].append(chunk)
+            nonzero_rows[spec.name] += chunk != writer.empty_chunk()  # zstd is lossless: equal bytes, equal rows
         radar_points += int(row.get("radar/count", 0))
         if _TICKS is not None:
             _TICKS.put(1)
-    # every file written, all-zero ones too (zarr skips those by default): a missing file is then damage
-    with zarr.config.set({"array.write_empty_chunks": True}):
-        group = zarr.open_group(layout.path, mode="r+")
-        for spec in specs:
-            group[spec.name][start : start + len(samples)] = rows[spec.name]
-    # how many rows of each array are not all zero: the chunks a sharded file must index
-    nonzero_rows = {spec.name: int(rows[spec.name].reshape(len(samples), -1).any(axis=1).sum()) for spec in specs}
+    for name, block in small.items():
+        nonzero_rows[name] = int(block[: len(samples)].reshape(len(samples), -1).any(axis=1).sum())
+        chunks[name] = [writers[name].encode_chunk(block)]
+    # every file written, all-zero ones too (zarr-python would skip those by default): a missing file is then damage
+    for name, writer in writers.items():
+        writer.write_file(shard, chunks[name])
     marker = {"shard": shard, "start": start, "samples": len(samples), "skipped": skipped, "radar_points": radar_points,
               "options_hash": options.options_hash(), "nonzero_rows": nonzero_rows}
     _write_json_atomic(marker_path, marker)
@@ -354,17 +369,19 @@ def build_layout(index: NuScenesIndex, options: PrepareOptions) -> StoreLayout:
     if options.image_format == "original":
         w, h = IMAGE_WIDTH, IMAGE_HEIGHT
         # the files themselves are stored: the capacity is the largest one (a stat per image)
-        largest = max((_file_bytes(cam.path) for s in index.samples for cam in s.cameras), default=1)
+        largest = max(map(_file_bytes, index.samples.camera_paths()), default=1)
         jpeg_capacity = -(-largest // 4096) * 4096
     else:
         w, h = stored_image_size(IMAGE_WIDTH, IMAGE_HEIGHT, options.image_scale)
         jpeg_capacity = -(-(w * h * 3 // 2) // 4096) * 4096  # half the raw size: q95 JPEGs stay far below
-    for sample in index.samples:
-        for cam in sample.cameras:
-            if (cam.width, cam.height) != (IMAGE_WIDTH, IMAGE_HEIGHT):
-                raise Car1InputError(f"sample {sample.token}: {cam.path} is {cam.width}x{cam.height}; car1 expects 1600x900 nuScenes images")
-    max_boxes = max((len(s.annotations) for s in index.samples), default=0)
-    categories = sorted({c for s in index.samples for c in s.annotations.category.tolist()})
+    columns = index.samples  # SampleColumns: whole-split questions answered from its columns
+    wrong_size = np.argwhere((columns.camera_width != IMAGE_WIDTH) | (columns.camera_height != IMAGE_HEIGHT))
+    if len(wrong_size):
+        sample = columns[int(wrong_size[0, 0])]
+        cam = sample.cameras[int(wrong_size[0, 1])]
+        raise Car1InputError(f"sample {sample.token}: {cam.path} is {cam.width}x{cam.height}; car1 expects 1600x900 nuScenes images")
+    max_boxes = int(columns.annotation_counts().max(initial=0))
+    categories = columns.categories_present()
     return StoreLayout(
         path=str(store_path(options.out, options.split)),
         progress_dir=str(progress_path(options.out, options.split)),
@@ -436,11 +453,9 @@ def _check_missing_sweeps(index: NuScenesIndex, options: PrepareOptions) -> None
     """Fail before any work when --missing-sweeps fail meets a key-frame-only dataroot."""
     if options.missing_sweeps != "fail":
         return
-    for sample in index.samples:
-        for chain in sample.radars:
-            for sweep in chain[1: options.radar_sweeps]:
-                if not os.path.exists(sweep.path):
-                    raise MissingSweepError(sweep.path, sample.token)
+    for path, sample in index.samples.older_sweep_paths(options.radar_sweeps):
+        if not os.path.exists(path):
+            raise MissingSweepError(path, index.samples[sample].token)
 
 
 def _existing_store_state(path: Path, options: PrepareOptions) -> str:
@@ -596,7 +611,7 @@ def _run_shards(todo, index: NuScenesIndex, options: PrepareOptions, layout: Sto
         _init_worker(None)
         for k, start in todo:
             try:
-                marker = write_shard(k, start, list(index.samples[start : start + per]), options, layout)
+                marker = write_shard(k, start, index.samples.span(start, start + per), options, layout)
             except Exception as err:
                 raise _abort_error(err, k, path, options) from None
             bar.update(marker["samples"])
@@ -607,7 +622,8 @@ def _run_shards(todo, index: NuScenesIndex, options: PrepareOptions, layout: Sto
         pool = cf.ProcessPoolExecutor(max_workers=min(options.workers, len(todo)), mp_context=context,
                                       initializer=_init_worker, initargs=(ticks,))
         try:
-            shard_of = {pool.submit(write_shard, k, start, list(index.samples[start : start + per]), options, layout): k
+            # a shard's samples go as columns (SampleColumns.span): its SampleInfo are built in the worker
+            shard_of = {pool.submit(write_shard, k, start, index.samples.span(start, start + per), options, layout): k
                         for k, start in todo}
             pending = set(shard_of)
             while pending:
@@ -770,7 +786,7 @@ def release_freed_memory() -> None:
 
 
 def _build_indexes(options: PrepareOptions, names: list[str]) -> list[NuScenesIndex]:
-    """The plain-data index of each split. The tables (about 1 GB of columns for trainval)
+    """The plain-data index of each split. The tables (about 1.3 GB of columns for trainval)
     live only in this function's frame: nothing returned refers to them."""
     tables = load_tables(options.dataroot, options.version)
     known = set(tables.category_name.tolist())
