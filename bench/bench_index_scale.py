@@ -84,7 +84,7 @@ if impl == "devkit":
     names = resolve_split("all", [s["name"] for s in tables.scene], dataroot, version)
     index = devkit_index(tables, names, "all", radar_sweeps=7)
 else:
-    index = build_index(dataroot, version, "all", radar_sweeps=7, progress=False, tables=tables)
+    index = build_index(dataroot, version, "all", radar_sweeps=7, tables=tables)
 t2 = time.perf_counter()
 index_peak = peak_since_reset()
 del tables

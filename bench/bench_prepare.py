@@ -302,7 +302,7 @@ def image_seconds_per_sample(dataroot: Path, version: str, split: str, limit: in
     from car1_data.nuscenes.images import stored_jpeg
     from car1_data.nuscenes.index import build_index
 
-    index = build_index(dataroot, version, split, radar_sweeps=1, limit=limit, progress=False)
+    index = build_index(dataroot, version, split, radar_sweeps=1, limit=limit)
     tries = []
     for _ in range(2):  # the faster of two (the machine is shared)
         started = time.process_time()

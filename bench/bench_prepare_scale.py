@@ -59,7 +59,7 @@ t1 = time.perf_counter()
 rows = {"sample": tables.num_samples, "sample_data": len(tables.data_sample), "sample_annotation": len(tables.annotation_sample),
         "ego_pose": len(tables.pose_rotation)}
 tables_peak = status("VmHWM:")
-index = build_index(dataroot, version, "all", radar_sweeps=7, progress=False, tables=tables)
+index = build_index(dataroot, version, "all", radar_sweeps=7, tables=tables)
 t2 = time.perf_counter()
 del tables
 gc.collect()

@@ -4,9 +4,11 @@ own geometry (get_box, get_sample_data, pyquaternion), on the real slice and the
 from __future__ import annotations
 
 import json
+import os
 import pickle
 import pickletools
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -28,7 +30,7 @@ from tests.devkit_index import devkit_index, devkit_splits, index_differences
 
 @pytest.fixture(scope="module")
 def source_index(source):
-    return build_index(source.dataroot, source.version, source.split, radar_sweeps=7, progress=False)
+    return build_index(source.dataroot, source.version, source.split, radar_sweeps=7)
 
 
 def test_index_covers_the_split_in_time_order(source, source_index):
@@ -42,12 +44,12 @@ def test_index_covers_the_split_in_time_order(source, source_index):
     for stamps in per_scene.values():
         assert stamps == sorted(stamps)
     # mini_val (the real slice) / val (the synthetic world) holds only the last scene
-    last = build_index(source.dataroot, source.version, source.last_scene_split, progress=False)
+    last = build_index(source.dataroot, source.version, source.last_scene_split)
     assert {s.scene_name for s in last.samples} == {source.scenes[-1]} and len(last) == source.samples_per_scene[-1]
 
 
 def test_index_is_plain_data(synth_source):
-    sample = build_index(synth_source.dataroot, synth_source.version, synth_source.split, progress=False).samples[0]
+    sample = build_index(synth_source.dataroot, synth_source.version, synth_source.split).samples[0]
     allowed = (str, int, float, bool, np.ndarray, tuple, type(None))
 
     def walk(obj):
@@ -203,19 +205,19 @@ def test_radar_sensor_to_ref_matches_devkit_multisweep_chain(source_index, sourc
 
 def test_limit_and_custom_splits(synth_source, tmp_path):
     first, last = synth_source.scenes
-    idx = build_index(synth_source.dataroot, synth_source.version, synth_source.split, limit=3, progress=False)
+    idx = build_index(synth_source.dataroot, synth_source.version, synth_source.split, limit=3)
     assert len(idx) == 3
     root = _copy_tables(synth_source, tmp_path)
     version = synth_source.version
     (root / version / "splits.json").write_text(json.dumps({"mine": [first], "val": [last]}))
-    mine = build_index(root, version, "mine", progress=False)
+    mine = build_index(root, version, "mine")
     assert {s.scene_name for s in mine.samples} == {first} and len(mine) == synth_source.samples_per_scene[0]
     (root / version / "splits.json").write_text(json.dumps({"mine": [first], "train": [last]}))
-    train = build_index(root, version, "train", progress=False)  # a custom split overrides the official one
+    train = build_index(root, version, "train")  # a custom split overrides the official one
     assert {s.scene_name for s in train.samples} == {last}
     (root / version / "splits.json").write_text(json.dumps({"typo": ["scene-9999"]}))
     with pytest.raises(Car1InputError, match="names scenes not in"):
-        build_index(root, version, "typo", progress=False)
+        build_index(root, version, "typo")
 
 
 def _copy_tables(source, tmp_path):
@@ -232,9 +234,9 @@ def test_bad_input_errors_name_the_problem(synth_source, tmp_path):
     with pytest.raises(Car1InputError, match=rf"--version v1.0-test: folder .* not found; versions found there: {version}"):
         check_dataroot(dataroot, "v1.0-test")
     with pytest.raises(Car1InputError, match="--split nonsense: no such split; choose one of: all, mini_train"):
-        build_index(dataroot, version, "nonsense", progress=False)
+        build_index(dataroot, version, "nonsense")
     with pytest.raises(Car1InputError, match="--split test: none of its 150 scenes"):
-        build_index(dataroot, version, "test", progress=False)
+        build_index(dataroot, version, "test")
     root = _copy_tables(synth_source, tmp_path)
     (root / version / "visibility.json").unlink()
     with pytest.raises(Car1InputError, match=r"table .*visibility.json is missing"):
@@ -246,7 +248,7 @@ def test_bad_input_errors_name_the_problem(synth_source, tmp_path):
 
 
 def _assert_equals_devkit(root, version, nusc, split, radar_sweeps=7, limit=None, tables=None):
-    mine = build_index(root, version, split, radar_sweeps=radar_sweeps, limit=limit, progress=False, tables=tables)
+    mine = build_index(root, version, split, radar_sweeps=radar_sweeps, limit=limit, tables=tables)
     reference = devkit_index(nusc, [s.name for s in mine.scenes], split, radar_sweeps=radar_sweeps, limit=limit)
     assert [s.name for s in mine.scenes] == [s["name"] for s in nusc.scene if s["name"] in {x.name for x in mine.scenes}]
     differences = index_differences(mine, reference)
@@ -262,7 +264,7 @@ def test_index_equals_devkit_field_by_field_on_the_real_slice(real_dataroot, rea
     for split, sweeps, limit in (("val", 7, None), ("mini_val", 1, None), ("all", 3, 5)):
         index = _assert_equals_devkit(real_dataroot, REAL_VERSION, real_nusc, split, sweeps, limit, tables)
         assert len(index) == {"val": 81, "mini_val": 41, "all": 5}[split]
-    assert sum(len(s.annotations) for s in build_index(real_dataroot, REAL_VERSION, "val", progress=False, tables=tables).samples) == 5049
+    assert sum(len(s.annotations) for s in build_index(real_dataroot, REAL_VERSION, "val", tables=tables).samples) == 5049
 
 
 def test_index_equals_devkit_field_by_field_on_the_synthetic_world(synth_world, synth_nusc):
@@ -289,6 +291,24 @@ def test_tables_read_in_small_pieces_equal_the_devkit(source, tmp_path, monkeypa
     monkeypatch.setattr(nuscenes_tables, "CHUNK_BYTES", 997)
     index = _assert_equals_devkit(root, version, NuScenes(version=version, dataroot=str(root), verbose=False), source.split)
     assert index.samples[0].scene_description == scenes[0]["description"] and len(index) == sum(source.samples_per_scene)
+
+
+@pytest.mark.parametrize("chunk_bytes", [997, None])
+def test_table_read_progress_counts_every_byte_of_the_13_files(synth_source, monkeypatch, chunk_bytes):
+    """load_tables' progress: many small reports (pieces of 997 bytes) or a few, summing to the
+    13 files' sizes (os.stat by hand) and never past them, and the tables read are the same."""
+    if chunk_bytes:
+        monkeypatch.setattr(nuscenes_tables, "CHUNK_BYTES", chunk_bytes)
+    folder = Path(synth_source.dataroot) / synth_source.version
+    by_hand = sum(os.stat(folder / f"{table}.json").st_size for table in nuscenes_tables.NUSCENES_TABLES)
+    reports: list[int] = []
+    tables = load_tables(synth_source.dataroot, synth_source.version, progress=reports.append)
+    assert nuscenes_tables.table_bytes(synth_source.dataroot, synth_source.version) == by_hand
+    assert sum(reports) == by_hand and min(reports) >= 0
+    if chunk_bytes:
+        assert len(reports) > by_hand // 997 // 2  # reported as it reads, not once per file
+    plain = load_tables(synth_source.dataroot, synth_source.version)
+    assert np.array_equal(tables.sample_token, plain.sample_token) and np.array_equal(tables.scene_name, plain.scene_name)
 
 
 @pytest.mark.parametrize("hash_collides", [False, True])
@@ -355,7 +375,7 @@ def test_bad_tables_give_one_line_naming_the_file(synth_source, tmp_path, damage
         _edit_table(tables, "scene", lambda text: "{}")
         match = r"scene.json: not a nuScenes scene table"
     with pytest.raises(Car1InputError, match=match) as err:
-        build_index(root, synth_source.version, synth_source.split, progress=False)
+        build_index(root, synth_source.version, synth_source.split)
     assert "\n" not in str(err.value)
 
 

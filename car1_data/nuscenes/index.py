@@ -292,13 +292,11 @@ def build_index(
     split: str,
     radar_sweeps: int = 7,
     limit: int | None = None,
-    progress: bool = True,
     tables: NuScenesTables | None = None,
 ) -> NuScenesIndex:
     """Index every sample of ``split`` as plain data (SampleColumns: a SampleInfo is built when
     a sample is asked for). ``tables`` may pass tables already read (prepare reads them once
-    for several splits); otherwise they are read here. ``progress`` is kept for callers: the
-    build is a few vectorised steps, with no per-sample loop to show a bar for."""
+    for several splits); otherwise they are read here."""
     if radar_sweeps < 1:
         raise Car1InputError(f"--radar-sweeps {radar_sweeps}: must be at least 1")
     if tables is None:

@@ -26,7 +26,7 @@ from importlib import resources
 from itertools import chain
 from operator import attrgetter
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import msgspec
 import numpy as np
@@ -278,7 +278,7 @@ CHUNK_BYTES = 1 << 20
 _LEADING_SPACE = re.compile(rb"\s*")
 
 
-def _decode(path: Path, record_type: type) -> list:
+def _decode_whole(path: Path, record_type: type) -> list:
     """The whole file at once; its errors name the file (and msgspec's place in it)."""
     try:
         return msgspec.json.decode(path.read_bytes(), type=list[record_type])
@@ -288,24 +288,31 @@ def _decode(path: Path, record_type: type) -> list:
         raise Car1InputError(f"{path}: not valid JSON ({err}); re-extract the file") from None
 
 
-def _decode_pieces(path: Path, record_type: type, chunk_bytes: int | None = None) -> Iterator[list]:
+def _decode_pieces(path: Path, record_type: type, chunk_bytes: int | None = None,
+                   progress: Callable[[int], None] | None = None) -> Iterator[list]:
     """The records of a table file, a piece of about ``chunk_bytes`` of JSON at a time, so
     neither the whole file nor all its records are held at once. A piece ends after a ``},``
     and is decoded in place (its first byte, the ``[`` or ``,`` before it, made a ``[`` and the
     ``,`` after it a ``]``); a piece that decodes is whole records (a cut inside a string or
     a nested object leaves text that is not valid JSON). A piece that does not decode is
     decoded again together with the rest of the file; if that fails too, the file is broken
-    and the whole file's decode gives the error (which names the record)."""
+    and the whole file's decode gives the error (which names the record). ``progress(n)`` is
+    told each n bytes read."""
     decoder = msgspec.json.Decoder(list[record_type])
     chunk_bytes = chunk_bytes or CHUNK_BYTES
+    progress = progress or (lambda n: None)
     with open(path, "rb") as f:
         buffer = bytearray(f.read(chunk_bytes))
+        progress(len(buffer))
         start = _LEADING_SPACE.match(buffer).end()
         if buffer[start:start + 1] != b"[":
-            yield _decode(path, record_type)
+            records = _decode_whole(path, record_type)
+            progress(path.stat().st_size - len(buffer))
+            yield records
             return
         while True:
             more = f.read(chunk_bytes)
+            progress(len(more))
             if more:
                 del buffer[:start]  # the unread part of the last piece: less than a record
                 buffer += more
@@ -326,7 +333,9 @@ def _decode_pieces(path: Path, record_type: type, chunk_bytes: int | None = None
                 buffer[start] = first
                 if more:
                     buffer[end - 1] = ord(",")
-                yield _decode_rest(path, record_type, decoder, b"[" + bytes(buffer[start + 1:]) + f.read())
+                rest = f.read()
+                progress(len(rest))
+                yield _decode_rest(path, record_type, decoder, b"[" + bytes(buffer[start + 1:]) + rest)
                 return
             yield piece
             del piece
@@ -342,14 +351,14 @@ def _decode_rest(path: Path, record_type: type, decoder: msgspec.json.Decoder, t
     try:
         return decoder.decode(text)
     except (msgspec.DecodeError, msgspec.ValidationError):
-        _decode(path, record_type)
+        _decode_whole(path, record_type)
         raise RuntimeError(f"{path}: decodes whole but not from a record boundary") from None
 
 
-def _columns(path: Path, record_type: type, extract) -> dict[str, np.ndarray]:
+def _table_columns(path: Path, record_type: type, extract, progress: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
     """``extract(records) -> {name: column}`` on each piece of the table, concatenated."""
     parts: dict[str, list] = {}
-    for records in _decode_pieces(path, record_type):
+    for records in _decode_pieces(path, record_type, progress=progress):
         for name, column in extract(records).items():
             parts.setdefault(name, []).append(column)
         del records
@@ -386,24 +395,41 @@ def _visibility(records: list, where: str) -> np.ndarray:
         raise Car1InputError(f"{where} a visibility_token is not a number 1..4; re-extract the file") from None
 
 
-def load_tables(dataroot: str | Path, version: str) -> NuScenesTables:
-    """Read the tables car1 needs from ``<dataroot>/<version>/`` (all 13 must exist)."""
+def table_bytes(dataroot: str | Path, version: str) -> int:
+    """The size of the 13 table files: what :func:`load_tables` reports to its ``progress``."""
+    folder = check_dataroot(dataroot, version) / version
+    return sum((folder / f"{table}.json").stat().st_size for table in NUSCENES_TABLES)
+
+
+def load_tables(dataroot: str | Path, version: str, progress: Callable[[int], None] | None = None) -> NuScenesTables:
+    """Read the tables car1 needs from ``<dataroot>/<version>/`` (all 13 must exist).
+    ``progress(n)``, if given, is told each n bytes of table files read (trainval's 13 files
+    are about 3 GB: half a minute), summing to :func:`table_bytes`."""
     root = check_dataroot(dataroot, version)
     folder = root / version
+    read = progress or (lambda n: None)
 
     def path(table: str) -> Path:
         return folder / f"{table}.json"
 
+    def whole(table_path: Path, record_type: type) -> list:  # a small table at once, its bytes reported
+        records = _decode_whole(table_path, record_type)
+        read(table_path.stat().st_size)
+        return records
+
+    def columns(table_path: Path, record_type: type, extract) -> dict[str, np.ndarray]:
+        return _table_columns(table_path, record_type, extract, progress=read)
+
     for table in ("attribute", "map", "visibility"):  # unused by the index, but a broken file is a broken dataroot
-        for _ in _decode_pieces(path(table), _Token):
+        for _ in _decode_pieces(path(table), _Token, progress=read):
             pass
 
-    sensors = _decode(path("sensor"), _Sensor)
+    sensors = whole(path("sensor"), _Sensor)
     sensor_tokens = TokenRows(_tokens(sensors, "token"))
     sensor_channel = np.array([r.channel for r in sensors], dtype=str)
     del sensors
 
-    calibrations = _decode(path("calibrated_sensor"), _Calibration)
+    calibrations = whole(path("calibrated_sensor"), _Calibration)
     calibration_tokens = TokenRows(_tokens(calibrations, "token"))
     calibration_sensor = sensor_tokens.rows(_tokens(calibrations, "sensor_token"), f"{path('calibrated_sensor')}: sensor_token")
     intrinsics = np.full((len(calibrations), 3, 3), np.nan)
@@ -414,22 +440,22 @@ def load_tables(dataroot: str | Path, version: str) -> NuScenesTables:
     calibration_rotation = _floats(calibrations, "rotation", 4)
     del calibrations
 
-    poses = _columns(path("ego_pose"), _Pose, lambda records: dict(
+    poses = columns(path("ego_pose"), _Pose, lambda records: dict(
         token=_tokens(records, "token"), translation=_floats(records, "translation", 3), rotation=_floats(records, "rotation", 4)))
     pose_tokens = TokenRows(poses.pop("token"))
 
-    logs = _decode(path("log"), _Log)
+    logs = whole(path("log"), _Log)
     log_tokens = TokenRows(_tokens(logs, "token"))
     log_location = np.array([r.location for r in logs], dtype=str)
     del logs
 
-    samples = _decode(path("sample"), _Sample)
+    samples = whole(path("sample"), _Sample)
     sample_token = _tokens(samples, "token")
     sample_tokens = TokenRows(sample_token)
     sample_next = sample_tokens.rows(_tokens(samples, "next"), f"{path('sample')}: next", allow_empty=True)
     del samples
 
-    scenes = _decode(path("scene"), _Scene)
+    scenes = whole(path("scene"), _Scene)
     scene_log = log_tokens.rows(_tokens(scenes, "log_token"), f"{path('scene')}: log_token")
     scene_first = sample_tokens.rows(_tokens(scenes, "first_sample_token"), f"{path('scene')}: first_sample_token")
     scene_columns = dict(
@@ -442,7 +468,7 @@ def load_tables(dataroot: str | Path, version: str) -> NuScenesTables:
     )
     del scenes
 
-    data = _columns(path("sample_data"), _SampleData, lambda records: dict(
+    data = columns(path("sample_data"), _SampleData, lambda records: dict(
         token=_tokens(records, "token"),
         sample_token=_tokens(records, "sample_token"),
         pose_token=_tokens(records, "ego_pose_token"),
@@ -462,18 +488,18 @@ def load_tables(dataroot: str | Path, version: str) -> NuScenesTables:
     data["data_channel"] = calibration_sensor[data["data_calibration"]]
     data["data_prev"] = TokenRows(data.pop("token")).rows(data.pop("prev"), f"{where} prev", allow_empty=True)
 
-    categories = _decode(path("category"), _Category)
+    categories = whole(path("category"), _Category)
     category_tokens = TokenRows(_tokens(categories, "token"))
     category_name = np.array([r.name for r in categories], dtype=str)
     del categories
-    instances = _columns(path("instance"), _Instance, lambda records: dict(
+    instances = columns(path("instance"), _Instance, lambda records: dict(
         token=_tokens(records, "token"), category=_tokens(records, "category_token")))
     instance_tokens = TokenRows(instances["token"])
     instance_category = category_tokens.rows(instances["category"], f"{path('instance')}: category_token")
     del instances
 
     where = f"{path('sample_annotation')}:"
-    annotations = _columns(path("sample_annotation"), _Annotation, lambda records: dict(
+    annotations = columns(path("sample_annotation"), _Annotation, lambda records: dict(
         annotation_token=_tokens(records, "token"),
         sample_token=_tokens(records, "sample_token"),
         annotation_instance_token=_tokens(records, "instance_token"),

@@ -53,7 +53,7 @@ from car1_data.errors import Car1InputError
 from car1_data.nuscenes.images import IMAGE_FORMATS, stored_image_scale, stored_image_size, stored_jpeg
 from car1_data.labels import box_footprints, rasterise_vehicle_labels, vehicle_mask
 from car1_data.nuscenes.index import NuScenesIndex, SampleInfo, build_index
-from car1_data.nuscenes.tables import load_tables
+from car1_data.nuscenes.tables import load_tables, table_bytes
 from car1_data.nuscenes.radar_accumulate import MissingSweepError, accumulate_radar
 from car1_data.nuscenes.radar_pcd import RadarPcdError
 from car1_data.store.layout import (
@@ -788,11 +788,13 @@ def release_freed_memory() -> None:
 def _build_indexes(options: PrepareOptions, names: list[str]) -> list[NuScenesIndex]:
     """The plain-data index of each split. The tables (about 1.3 GB of columns for trainval)
     live only in this function's frame: nothing returned refers to them."""
-    tables = load_tables(options.dataroot, options.version)
+    with tqdm(total=table_bytes(options.dataroot, options.version), desc="reading tables", unit="B", unit_scale=True,
+              disable=not options.progress, dynamic_ncols=True) as bar:
+        tables = load_tables(options.dataroot, options.version, progress=bar.update)
     known = set(tables.category_name.tolist())
     unknown = sorted(set(options.vehicle_categories or ()) - known)
     if unknown:
         raise Car1InputError(f"--vehicle-categories: {', '.join(unknown)} not in this dataroot's category table "
                              f"(known: {', '.join(sorted(known))})")
     return [build_index(options.dataroot, options.version, name, radar_sweeps=options.radar_sweeps,
-                        limit=options.limit, progress=options.progress, tables=tables) for name in names]
+                        limit=options.limit, tables=tables) for name in names]
