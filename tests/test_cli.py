@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -77,3 +78,31 @@ def test_train_help_says_why_bevradar_is_the_default_labels():
     assert "bevradar (default for a new run: the CaR1 authors' labels, to reproduce their run)" in train_help
     eval_help = words("eval")
     assert "--skip-scene-start" in eval_help and "the CaR1 authors' loader evaluates" in eval_help
+
+
+def test_demo_runs_end_to_end_and_its_table_is_its_checkpoints_eval(tmp_path):
+    """`car1 demo` (the README's main job) at its smallest: a world synthesised, prepared,
+    the tiny preset trained one epoch, evaluated, pictures written. Its eval.json must be what a
+    separate `car1 eval` of the checkpoint it names on the store it names gives, cell counts
+    included (one epoch predicts little: the union counts tie the table to the held-out store's
+    labels), on every held-out sample, and every picture must decode. The suite runs it on
+    both stacks, so the demo is proven on numpy 2 without the devkit too."""
+    import cv2
+
+    out = tmp_path / "demo"
+    demo = subprocess.run([sys.executable, "-m", "cli", "demo", "--out", str(out), "--scenes", "2", "--samples", "6",
+                           "--epochs", "1"], capture_output=True, text=True, timeout=900,
+                          env={**__import__("os").environ, "OMP_NUM_THREADS": "1"})
+    assert demo.returncode == 0, demo.stderr[-2000:]
+    report = json.loads((out / "eval.json").read_text())
+    assert report["samples"] == 6 and report["preset"] == "tiny" and report["mode"] == "fusion"
+    assert f"IoU on 6 samples of {report['store']}" in demo.stdout
+    for picture in ("val_sample0.png", "predictions.png", "run/curves.png"):
+        image = cv2.imread(str(out / picture))
+        assert image is not None and image.shape[0] > 100 and image.std() > 0, picture
+    again = run_car1("eval", "--checkpoint", report["checkpoint"], "--cache", report["store"],
+                     "--out", str(tmp_path / "again.json"))
+    assert again.returncode == 0, again.stderr[-2000:]
+    again = json.loads((tmp_path / "again.json").read_text())
+    assert report["counts"]["vehicle"]["union"] > 0  # the held-out scene has vehicles: the counts are not vacuous
+    assert again["counts"] == report["counts"] and again["iou"] == report["iou"] and again["samples"] == report["samples"]
