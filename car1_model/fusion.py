@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from .config import FusionConfig
-from .layers import ConvBnAct, DoubleConv, SqueezeExcitation
+from .layers import Conv2d, ConvBnAct, DoubleConv, SqueezeExcitation
 
 
 class AdaptiveFusion(nn.Module):
@@ -33,7 +33,7 @@ class AdaptiveFusion(nn.Module):
         self.radar = DoubleConv(radar_channels, c) if radar_channels is not None else None
         both = self.camera is not None and self.radar is not None
         self.weights = (
-            nn.Sequential(ConvBnAct(2 * c, cfg.weight_hidden, 3), nn.Conv2d(cfg.weight_hidden, 2, 1)) if both else None
+            nn.Sequential(ConvBnAct(2 * c, cfg.weight_hidden, 3), Conv2d(cfg.weight_hidden, 2, 1)) if both else None
         )
         self.se = SqueezeExcitation(c, cfg.se_reduction)
 

@@ -21,7 +21,7 @@ from torch import nn
 from car1_data.conventions import GRID_200, GRID_256, BevGrid
 
 from .geometry import resample_grid
-from .layers import ConvBnAct, at_least_float32, float32_region
+from .layers import Conv2d, ConvBnAct, at_least_float32, float32_region
 
 
 class LogitHead(nn.Sequential):
@@ -31,7 +31,7 @@ class LogitHead(nn.Sequential):
     def __init__(self, in_channels: int, channels: int, prior_probability: float = 0.5, convs: int = 1) -> None:
         if not 0.0 < prior_probability < 1.0:
             raise ValueError(f"prior_probability {prior_probability} must be in (0, 1)")
-        logit = nn.Conv2d(channels, 1, 1)
+        logit = Conv2d(channels, 1, 1)
         nn.init.constant_(logit.bias, math.log(prior_probability / (1.0 - prior_probability)))
         layers = [ConvBnAct(in_channels if i == 0 else channels, channels, 3) for i in range(convs)]
         super().__init__(*layers, logit)

@@ -13,7 +13,7 @@ from car1_data.errors import Car1InputError
 
 from .config import ImageBackboneConfig
 from .image_weights import load_backbone_weights
-from .layers import ConvBnAct
+from .layers import Conv2d, ConvBnAct
 
 EXPECTED_STRIDES = (8, 16, 32)
 
@@ -62,8 +62,8 @@ class FPN(nn.Module):
 
     def __init__(self, in_channels: list[int], channels: int) -> None:
         super().__init__()
-        self.lateral = nn.ModuleList(nn.Conv2d(c, channels, 1) for c in in_channels)
-        self.smooth = nn.ModuleList(nn.Conv2d(channels, channels, 3, padding=1) for _ in in_channels)
+        self.lateral = nn.ModuleList(Conv2d(c, channels, 1) for c in in_channels)
+        self.smooth = nn.ModuleList(Conv2d(channels, channels, 3, padding=1) for _ in in_channels)
 
     def forward(self, features: list[torch.Tensor]) -> list[torch.Tensor]:
         laterals = [conv(f) for conv, f in zip(self.lateral, features)]

@@ -38,7 +38,7 @@ from car1_data.conventions import GRID_256, BevGrid
 
 from .config import ViewTransformConfig
 from .geometry import bev_cell_index
-from .layers import at_least_float32, float32_region
+from .layers import Conv2d, at_least_float32, float32_region
 
 # Products (depth bins x pixels x channels) splatted at a time: 2**21 float32 = 8 MiB, as many
 # depth bins as fit (one at the full size, 6 x 40 x 100 pixels x 80 channels: there the fastest
@@ -163,7 +163,7 @@ class LSSTransform(nn.Module):
         self.grid = grid
         self.depth_bins = cfg.depth_bins
         self.context_channels = cfg.out_channels // cfg.z_bins
-        self.depth_net = nn.Conv2d(in_channels, self.depth_bins + self.context_channels, 1)
+        self.depth_net = Conv2d(in_channels, self.depth_bins + self.context_channels, 1)
 
     def cells(
         self, intrinsics: torch.Tensor, image_transform: torch.Tensor, cam_to_ref: torch.Tensor,

@@ -23,7 +23,7 @@ from car1_data.conventions import GRID_256, BevGrid
 
 from .config import PTv3Config, RadarBevConfig
 from .geometry import bev_cell_index
-from .layers import ConvBnAct
+from .layers import Conv2d, ConvBnAct
 from .ptv3 import PointTransformerV3, Voxels, grid_coordinates, grid_sample_points, measure_levels, offsets_to_batch, zeros_through
 
 
@@ -57,7 +57,7 @@ class PyramidAggregation(nn.Module):
             stride = 1 if level == 0 else 2
             self.levels.append(nn.Sequential(ConvBnAct(previous, c, 3, stride), ConvBnAct(c, c, k)))
             previous = c
-        self.lateral = nn.ModuleList(nn.Conv2d(c, neck, 1) for c in ch)
+        self.lateral = nn.ModuleList(Conv2d(c, neck, 1) for c in ch)
         self.top_down = nn.ModuleList(ConvBnAct(neck, neck, 3) for _ in ch)
         self.down = nn.ModuleList(ConvBnAct(neck, neck, 3, 2) for _ in ch[1:])
         self.bottom_up = nn.ModuleList(ConvBnAct(neck, neck, 3) for _ in ch[1:])

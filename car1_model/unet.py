@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .config import UNetConfig
-from .layers import ConvBnAct, DoubleConv
+from .layers import Conv2d, ConvBnAct, DoubleConv
 
 
 def encode_levels(down: nn.ModuleList, x: torch.Tensor) -> list[torch.Tensor]:
@@ -39,9 +39,9 @@ class AttentionGate(nn.Module):
 
     def __init__(self, gate_channels: int, skip_channels: int, inter_channels: int) -> None:
         super().__init__()
-        self.gate = nn.Sequential(nn.Conv2d(gate_channels, inter_channels, 1, bias=False), nn.BatchNorm2d(inter_channels))
-        self.skip = nn.Sequential(nn.Conv2d(skip_channels, inter_channels, 1, bias=False), nn.BatchNorm2d(inter_channels))
-        self.psi = nn.Sequential(nn.Conv2d(inter_channels, 1, 1), nn.BatchNorm2d(1), nn.Sigmoid())
+        self.gate = nn.Sequential(Conv2d(gate_channels, inter_channels, 1, bias=False), nn.BatchNorm2d(inter_channels))
+        self.skip = nn.Sequential(Conv2d(skip_channels, inter_channels, 1, bias=False), nn.BatchNorm2d(inter_channels))
+        self.psi = nn.Sequential(Conv2d(inter_channels, 1, 1), nn.BatchNorm2d(1), nn.Sigmoid())
 
     def forward(self, gate: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
         return skip * self.psi(torch.relu(self.gate(gate) + self.skip(skip)))
@@ -82,9 +82,9 @@ class UpConvAttentionGate(nn.Module):
 
     def __init__(self, gate_channels: int, skip_channels: int, inter_channels: int) -> None:
         super().__init__()
-        self.gate = nn.Sequential(nn.Conv2d(gate_channels, inter_channels, 1), nn.BatchNorm2d(inter_channels))
-        self.skip = nn.Sequential(nn.Conv2d(skip_channels, inter_channels, 1), nn.BatchNorm2d(inter_channels))
-        self.psi = nn.Sequential(nn.Conv2d(inter_channels, 1, 1), nn.Sigmoid())
+        self.gate = nn.Sequential(Conv2d(gate_channels, inter_channels, 1), nn.BatchNorm2d(inter_channels))
+        self.skip = nn.Sequential(Conv2d(skip_channels, inter_channels, 1), nn.BatchNorm2d(inter_channels))
+        self.psi = nn.Sequential(Conv2d(inter_channels, 1, 1), nn.Sigmoid())
 
     def forward(self, gate: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
         return skip * self.psi(torch.relu(self.gate(gate) + self.skip(skip)))
@@ -121,7 +121,7 @@ class UpConvAttentionUNet(nn.Module):
             self.ups.append(UpConv(ch[level + 1], c))
             self.gates.append(UpConvAttentionGate(c, c, c // 2))
             self.merge.append(DoubleConv(2 * c, c, bias=True))
-        self.project = nn.Conv2d(ch[0], cfg.out_channels, 1)
+        self.project = Conv2d(ch[0], cfg.out_channels, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         skips = encode_levels(self.down, x)

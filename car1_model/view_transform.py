@@ -21,7 +21,7 @@ from car1_data.conventions import GRID_256, BevGrid
 
 from .config import ViewTransformConfig
 from .geometry import ref_to_pixel_matrices, voxel_centres
-from .layers import ConvBnAct, float32_region
+from .layers import Conv2d, ConvBnAct, float32_region
 from .lss import LSSTransform
 
 
@@ -74,7 +74,7 @@ class ViewTransform(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.grid = grid
-        self.reduce = nn.Conv2d(in_channels, cfg.lift_channels, 1)  # reduce before lifting: memory
+        self.reduce = Conv2d(in_channels, cfg.lift_channels, 1)  # reduce before lifting: memory
         self.register_buffer("voxels", voxel_centres(grid, cfg.z_range, cfg.z_bins), persistent=False)
         self.bev_conv = ConvBnAct(cfg.lift_channels * cfg.z_bins, cfg.out_channels, 3)
 
