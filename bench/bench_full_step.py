@@ -97,6 +97,7 @@ def run_step(precision: str, smoke: bool) -> dict:
     import torch
 
     from car1_model import build_car1, car1_loss, count_parameters
+    from car1_model.layers import cpu_has_bf16_units
     from car1_model.synthetic import synthetic_batch
 
     preset, image, points = ("tiny", SMOKE_IMAGE, SMOKE_POINTS) if smoke else ("full", FULL_IMAGE, RADAR_POINTS)
@@ -125,7 +126,7 @@ def run_step(precision: str, smoke: bool) -> dict:
             "parameters": n_params, "parameter_bytes": sum(p.numel() * p.element_size() for p in model.parameters()),
             "grad_bytes": sum(p.grad.numel() * p.grad.element_size() for p in model.parameters() if p.grad is not None),
             "adamw_state_bytes": state_bytes, "activation_bytes": saved.bytes, "rss_after_build_bytes": rss_model,
-            "load_average": os.getloadavg()[1], "torch": torch.__version__}
+            "load_average": os.getloadavg()[1], "torch": torch.__version__, "cpu_bf16_units": cpu_has_bf16_units()}
 
 
 def run_child(precision: str, smoke: bool) -> dict:
@@ -172,7 +173,12 @@ def report(results: list[dict], smoke: bool) -> str:
         + f"One training step of `{first['preset']}` ({first['parameters'] / 1e6:.2f} M parameters, random init as "
         f"`--image-weights none`) on one synthetic sample: 6 x {h} x {w} images, {first['radar_points']} radar points; "
         "forward + loss, backward, AdamW step. Each precision ran in its own process; peak memory is that process's "
-        "peak resident set (model build included).",
+        "peak resident set (model build included)."
+        + ("" if first.get("cpu_bf16_units", True) else
+           " This CPU has no bf16 units (AVX512-BF16 / AMX): under bf16 autocast car1's convolutions run their bf16 "
+           "arithmetic (bf16-rounded inputs, weights and results, float32 sums) through float32 kernels "
+           "(`car1_model.layers.Conv2d`), since this torch's own bf16 convolution falls back to a scalar GEMM "
+           "50-150x slower than fp32 there; linear layers and attention run torch's bf16 kernels."),
         "",
         "| precision | forward (s) | backward (s) | AdamW step (s) | step (s) | peak RSS (GiB) | RSS after build (GiB) | loss finite |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",

@@ -13,7 +13,7 @@ from car1_data.errors import Car1InputError
 
 from .config import ImageBackboneConfig
 from .image_weights import load_backbone_weights
-from .layers import Conv2d, ConvBnAct
+from .layers import Conv2d, ConvBnAct, with_car1_convs
 
 EXPECTED_STRIDES = (8, 16, 32)
 
@@ -33,6 +33,7 @@ def create_backbone(cfg: ImageBackboneConfig) -> nn.Module:
     classifier included or not), a torch file or ``.safetensors`` (as the Hugging Face hub stores
     timm's weights); every backbone tensor must come from it. timm's pretrained weights are
     resolved to such a file first by :func:`car1_model.image_weights.resolve_image_weights`.
+    Its convolutions are :class:`car1_model.layers.Conv2d` (the same parameters).
     """
     weights = cfg.weights
     if weights in ("auto", "timm") or (isinstance(weights, str) and weights.startswith("timm:")):
@@ -54,7 +55,7 @@ def create_backbone(cfg: ImageBackboneConfig) -> nn.Module:
         raise ValueError(f"{cfg.name} out_indices {cfg.out_indices} give strides {strides}, need {EXPECTED_STRIDES}")
     if path is not None:
         load_backbone_weights(model, path, cfg.name)
-    return model
+    return with_car1_convs(model)  # CPU bf16 autocast without bf16 units: float32 kernels (layers.Conv2d)
 
 
 class FPN(nn.Module):

@@ -80,6 +80,16 @@ class Conv2d(nn.Conv2d):
         return super()._conv_forward(x, weight, bias)
 
 
+def with_car1_convs(module: nn.Module) -> nn.Module:
+    """Every plain ``nn.Conv2d`` inside ``module`` (e.g. timm's) made a :class:`Conv2d` in place:
+    the subclass adds no state, so parameters, state dict and every other context stay as they
+    are. Returns ``module``."""
+    for m in module.modules():
+        if type(m) is nn.Conv2d:
+            m.__class__ = Conv2d
+    return module
+
+
 class ConvBnAct(nn.Sequential):
     """Conv2d + BatchNorm2d + activation, 'same' padding. ``bias``: a conv bias before the
     BatchNorm is redundant (the norm's shift absorbs it) but counts as parameters; the CaR1

@@ -103,3 +103,17 @@ def test_conv2d_on_a_cpu_without_bf16_units_computes_autocasts_bf16_convolution(
     monkeypatch.setattr(layers, "cpu_has_bf16_units", lambda: True)
     for a, b in zip(_conv_step(conv, x, grad, amp=True), theirs):
         assert b is None or torch.equal(a, b)
+
+
+def test_every_convolution_of_the_network_is_car1s_conv2d():
+    """timm's backbone included, made so in place: the parameters and state dict keys stay."""
+    from car1_model import build_car1
+
+    torch.manual_seed(0)
+    model = build_car1("tiny")
+    convs = [m for m in model.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert convs and all(type(m) is Conv2d for m in convs)
+    plain = torch.nn.Sequential(torch.nn.Conv2d(3, 4, 3), torch.nn.BatchNorm2d(4))
+    keys, weight = list(plain.state_dict()), plain[0].weight
+    assert layers.with_car1_convs(plain) is plain and type(plain[0]) is Conv2d
+    assert list(plain.state_dict()) == keys and plain[0].weight is weight
