@@ -227,13 +227,9 @@ def main(argv: list[str] | None = None) -> str:
             raise SystemExit(f"--precision {precision}: choose fp32 or bf16")
         results.append(run_child(precision, args.smoke))
         print(json.dumps(results[-1]), flush=True)
-    markdown = report(results, args.smoke)
-    print(markdown)
-    if not args.no_write:
-        from bench.report import write_section
+    from bench.report import publish
 
-        write_section("full_step", markdown)
-    return markdown
+    return publish("full_step", report(results, args.smoke), write=not args.no_write)
 
 
 if __name__ == "__main__":

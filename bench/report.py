@@ -34,3 +34,11 @@ def write_section(name: str, markdown: str) -> Path:
     text = pattern.sub(lambda _m: block, text) if pattern.search(text) else text.rstrip() + "\n\n" + block + "\n"
     DOC.write_text(text)
     return DOC
+
+
+def publish(name: str, markdown: str, write: bool) -> str:
+    """Print a bench's ``markdown`` and, when ``write``, make it section ``name`` of docs/benchmarks.md."""
+    print(markdown)
+    if write:
+        write_section(name, markdown)
+    return markdown
