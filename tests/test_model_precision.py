@@ -81,8 +81,8 @@ def test_full_size_head_under_autocast_is_finite_and_close_to_fp32():
     cfg = preset("full")
     torch.manual_seed(0)
     head = SegmentationHead(cfg.unet.out_channels, cfg.head.channels, cfg.head.prior_probability, cfg.head.convs).eval()
-    # channels_last: the same function (tested below), and this CPU's bf16 convolutions are ~15x
-    # faster in it than in NCHW (two 256-channel 3x3 convs at 200 x 200)
+    # channels_last: the same function (tested below); on a CPU with bf16 units torch's own bf16
+    # convolutions are faster in it than in NCHW (without, layers.Conv2d uses float32 kernels)
     head = head.to(memory_format=torch.channels_last)
     x = torch.randn(1, cfg.unet.out_channels, 256, 256).contiguous(memory_format=torch.channels_last)
     with torch.no_grad():
