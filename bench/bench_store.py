@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 
 from bench.report import machine_line, write_section
-from car1_data.conventions import CAMERA_ORDER, RADAR_FEATURE_NAMES, RADAR_POINT_COLUMNS
+from car1_data.conventions import CAMERA_ORDER, IMAGE_HEIGHT, IMAGE_WIDTH, RADAR_FEATURE_NAMES, RADAR_POINT_COLUMNS
 from car1_data.nuscenes.radar_accumulate import encode_radar_features
 from car1_data.store.layout import (SCHEMA_VERSION, ArraySpec, ArrayReader, ProcessReaders, StoreTables, create_store,
                                     encode_token, read_whole_array, store_arrays)
@@ -104,7 +104,9 @@ def build_store(path: Path, samples: int, specs: tuple[ArraySpec, ...]) -> Path:
     import zarr
 
     attrs = {"schema_version": SCHEMA_VERSION, "complete": True, "categories": ["a", "vehicle.car", "b"],
-             "vehicle_categories": ["vehicle.car"], "num_samples": samples, "samples_per_shard": PER_SHARD}
+             "vehicle_categories": ["vehicle.car"], "num_samples": samples, "samples_per_shard": PER_SHARD,
+             "image_format": "jpeg", "image_size": list(IMAGE_SIZE),  # small JPEGs standing for 1600x900 cameras
+             "stored_image_scale": [IMAGE_SIZE[0] / IMAGE_WIDTH, IMAGE_SIZE[1] / IMAGE_HEIGHT]}
     create_store(path, samples, specs, PER_SHARD, attrs)
     rng = np.random.default_rng(0)
     jpegs = [cv2.imencode(".jpg", rng.integers(0, 255, (IMAGE_SIZE[1], IMAGE_SIZE[0], 3), dtype=np.uint8))[1].ravel()
