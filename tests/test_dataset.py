@@ -484,3 +484,35 @@ def test_collate_offsets_with_an_empty_sample() -> None:
     assert batch["radar_points"].shape == (8, 20) and batch["radar_features"].shape == (8, 42)
     assert batch["radar_points"][3:, 0].tolist() == [5.0] * 5 and batch["token"] == ["a", "b", "c"]
     assert batch["valid_256"].shape == (3, 1, 256, 256)
+
+
+_FORK_AFTER_OPENCV = r"""
+import sys
+import cv2, numpy as np
+from car1_data.training.dataset import Car1Dataset
+from car1_data.training.loader import make_loader
+image = np.random.default_rng(0).random((2000, 2000), dtype=np.float32)
+cv2.GaussianBlur(image, (31, 31), 5)  # the parent's OpenCV thread pool now runs
+threads = cv2.getNumThreads()
+loader = make_loader(Car1Dataset(sys.argv[1]), 2, shuffle=False, num_workers=1, worker_type="process",
+                     persistent_workers=False)
+batch = next(iter(loader))
+print("batch", len(batch["images"]), threads == cv2.getNumThreads())
+"""
+
+
+def test_process_workers_start_after_the_parent_used_opencv_threads(store, tmp_path):
+    """Forked loader workers after the parent ran OpenCV's thread pool: each worker's
+    cv2.setNumThreads(1) used to wait forever for the pool's threads, which a fork does not copy
+    (`car1 eval` hung at its first batch with OpenCV 4.11 and 5.1); now the first batch arrives and
+    the parent keeps its OpenCV threads."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "fork_after_opencv.py"
+    script.write_text(_FORK_AFTER_OPENCV)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env.pop("OPENCV_FOR_THREADS_NUM", None)
+    done = subprocess.run([sys.executable, str(script), str(store)], capture_output=True, text=True, timeout=180, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split() == ["batch", "2", "True"]

@@ -9,6 +9,7 @@ one replica when not distributed, seeded by (seed, epoch).
 """
 from __future__ import annotations
 
+import functools
 import os
 import sys
 from collections import deque
@@ -103,6 +104,20 @@ class ShardSampler(Sampler):
 
     def __len__(self) -> int:
         return len(self.indices)
+
+
+@functools.cache
+def idle_opencv_threads_across_forks() -> None:
+    """Before each fork of this process, OpenCV's thread pool is stopped (setNumThreads(1)) and
+    restarted after it in the parent. A forked child inherits the pool's state without its
+    threads, and the child's ``cv2.setNumThreads`` (worker_init) then waits for them forever:
+    measured here with OpenCV 4.11 and 5.1, `car1 eval` hung at its first batch once the parent
+    had used OpenCV's pool. Registered once per process (os.register_at_fork cannot be undone)."""
+    import cv2
+
+    threads: list[int] = []
+    os.register_at_fork(before=lambda: (threads.append(cv2.getNumThreads()), cv2.setNumThreads(1)),
+                        after_in_parent=lambda: cv2.setNumThreads(threads.pop()))
 
 
 def worker_init(worker_id: int) -> None:
@@ -253,6 +268,8 @@ def make_loader(dataset: Car1Dataset, batch_size: int, *, shuffle: bool = True, 
         return ThreadLoader(dataset, batch_size, EpochSampler(base), num_workers, drop_last, pin, prefetch_factor)
     extra = {}
     if num_workers > 0:
+        if multiprocessing_context in (None, "fork"):
+            idle_opencv_threads_across_forks()
         extra = dict(persistent_workers=persistent_workers, prefetch_factor=prefetch_factor,
                      multiprocessing_context=multiprocessing_context)
     return Car1Loader(dataset, batch_size=batch_size, sampler=EpochSampler(base), num_workers=num_workers,
