@@ -30,7 +30,10 @@ def cpu_has_bf16_units() -> bool:
     """Whether this CPU has bf16 matrix instructions (AVX512-BF16 or AMX), which oneDNN's bf16
     convolutions need. Without them this torch's CPU bf16 convolution forward falls back to a
     scalar GEMM, 50-150x slower than float32 (docs/benchmarks.md, full_step)."""
-    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    try:  # a private op (present in torch 2.4 to 2.14); without it, assume no bf16 units (only speed differs)
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
 
 
 def bf16_conv_in_float32(device: torch.device) -> bool:
