@@ -60,7 +60,7 @@ def forward_backward(module: torch.nn.Module, make_args: Callable[[], tuple], re
 
 def tiny_step(preset: str, image: tuple[int, int], points: int, reps: int) -> dict[str, Any]:
     from car1_model import build_car1, car1_loss
-    from car1_model.synthetic import synthetic_batch
+    from car1_model.network.synthetic import synthetic_batch
 
     torch.manual_seed(0)
     model = build_car1(preset).train()
@@ -87,14 +87,14 @@ def tiny_step(preset: str, image: tuple[int, int], points: int, reps: int) -> di
 def full_blocks(crop: int, reps: int, smoke: bool) -> dict[str, tuple[tuple[float, float], tuple[float, float]]]:
     """label -> ((fp32 fwd, bwd), (bf16 fwd, bwd))."""
     from car1_model import build_car1
-    from car1_model.config import preset
-    from car1_model.deformable_attention import build_deformable
-    from car1_model.fusion import build_fusion
-    from car1_model.heads import LogitHead
-    from car1_model.lss import LSSTransform
-    from car1_model.radar_bev import build_radar_neck
-    from car1_model.synthetic import synthetic_batch
-    from car1_model.unet import build_decoder
+    from car1_model.network.config import preset
+    from car1_model.network.deformable_attention import build_deformable
+    from car1_model.network.fusion import build_fusion
+    from car1_model.network.heads import LogitHead
+    from car1_model.network.lss import LSSTransform
+    from car1_model.network.radar_bev import build_radar_neck
+    from car1_model.network.synthetic import synthetic_batch
+    from car1_model.network.unet import build_decoder
 
     name = "tiny" if smoke else "full"
     cfg = preset(name)
@@ -140,7 +140,7 @@ def full_blocks(crop: int, reps: int, smoke: bool) -> dict[str, tuple[tuple[floa
 
 
 def report(tiny: dict[str, dict], full: dict, args: argparse.Namespace) -> str:
-    from car1_model.layers import cpu_has_bf16_units
+    from car1_model.network.layers import cpu_has_bf16_units
 
     ms = lambda s: f"{1000 * s:.0f}"  # noqa: E731
     names = list(tiny)

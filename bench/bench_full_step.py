@@ -97,8 +97,8 @@ def run_step(precision: str, smoke: bool) -> dict:
     import torch
 
     from car1_model import build_car1, car1_loss, count_parameters
-    from car1_model.layers import cpu_has_bf16_units
-    from car1_model.synthetic import synthetic_batch
+    from car1_model.network.layers import cpu_has_bf16_units
+    from car1_model.network.synthetic import synthetic_batch
 
     preset, image, points = ("tiny", SMOKE_IMAGE, SMOKE_POINTS) if smoke else ("full", FULL_IMAGE, RADAR_POINTS)
     torch.manual_seed(0)
@@ -177,7 +177,7 @@ def report(results: list[dict], smoke: bool) -> str:
         + ("" if first.get("cpu_bf16_units", True) else
            " This CPU has no bf16 units (AVX512-BF16 / AMX): under bf16 autocast car1's convolutions run their bf16 "
            "arithmetic (bf16-rounded inputs, weights and results, float32 sums) through float32 kernels "
-           "(`car1_model.layers.Conv2d`), since this torch's own bf16 convolution falls back to a scalar GEMM "
+           "(`car1_model.network.layers.Conv2d`), since this torch's own bf16 convolution falls back to a scalar GEMM "
            "50-150x slower than fp32 there; linear layers and attention run torch's bf16 kernels."),
         "",
         "| precision | forward (s) | backward (s) | AdamW step (s) | step (s) | peak RSS (GiB) | RSS after build (GiB) | loss finite |",

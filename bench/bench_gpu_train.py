@@ -256,7 +256,7 @@ def eval_variant(cache: Path, work: Path, args: argparse.Namespace, deadline: fl
 
 
 def synthetic_device_batch(batch_size: int, image: tuple[int, int], device: torch.device) -> dict:
-    from car1_model.synthetic import synthetic_batch
+    from car1_model.network.synthetic import synthetic_batch
 
     batch = synthetic_batch(batch_size, image, [RADAR_POINTS] * batch_size, seed=1)
     return {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
@@ -362,7 +362,7 @@ def report(card: str, machine: str, args: argparse.Namespace, results: Results, 
 def main(argv: list[str] | None = None) -> str:
     args = parse_args(argv)
     from bench.report import machine_line, write_section
-    from car1_model.evaluate import device_name
+    from car1_model.training.evaluate import device_name
 
     if args.record:  # the GPU machine's docs/ stay there; its summary.md comes back
         markdown = (Path(args.record) / "summary.md").read_text()

@@ -29,7 +29,7 @@ def trivial_baselines(train_store: Path, val_store: Path) -> dict[str, float]:
     """IoU (visible-vehicle protocol) of all-background and of the training mean-occupancy map."""
     from car1_data.training.augment import labels_from_visibility_map
     from car1_data.store.layout import open_store
-    from car1_model.metrics import trivial_iou
+    from car1_model.training.metrics import trivial_iou
 
     def targets(path: Path):
         store = open_store(path)
@@ -54,10 +54,10 @@ def geometry_probe(cache: Path, input_scale: float, steps: int = 300) -> dict[st
     import torch
 
     from car1_data.conventions import GRID_256
-    from car1_model.geometry import ref_to_pixel_matrices, voxel_centres
-    from car1_model.image_backbone import normalise_images
-    from car1_model.train import build_loader
-    from car1_model.view_transform import lift_to_voxels
+    from car1_model.network.geometry import ref_to_pixel_matrices, voxel_centres
+    from car1_model.network.image_backbone import normalise_images
+    from car1_model.training.train import build_loader
+    from car1_model.network.view_transform import lift_to_voxels
 
     z_bins = 8
     voxels = voxel_centres(GRID_256, (-3.0, 5.0), z_bins)

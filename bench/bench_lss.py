@@ -47,9 +47,9 @@ def rss_bytes() -> int:
 
 def inputs(shape: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
     """(logits (D, P), context (P, C), cells (D, P), n_cells) of one sample."""
-    from car1_model.config import ViewTransformConfig
-    from car1_model.lss import LSSTransform
-    from car1_model.synthetic import synthetic_batch
+    from car1_model.network.config import ViewTransformConfig
+    from car1_model.network.lss import LSSTransform
+    from car1_model.network.synthetic import synthetic_batch
 
     h, w = shape["image"]
     batch = synthetic_batch(1, (h, w), 0)
@@ -65,7 +65,7 @@ def inputs(shape: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
 
 
 def run_variant(variant: str, logits, context, cells, n_cells: int):
-    from car1_model.lss import splat
+    from car1_model.network.lss import splat
 
     probs = logits.softmax(0).requires_grad_()
     ctx = context.clone().requires_grad_()
@@ -135,7 +135,7 @@ def report(rows: list[dict], errors: dict[str, float], shape: dict, threads: int
             f"{r['peak_extra_bytes'] / MIB:.0f} | {r['peak_extra_bytes'] / max(naive['peak_extra_bytes'], 1):.2f}x | "
             f"{errors.get(r['variant'], 0.0):.1e} |"
         )
-    from car1_model.lss import SPLAT_CHUNK_ELEMENTS, depth_chunk
+    from car1_model.network.lss import SPLAT_CHUNK_ELEMENTS, depth_chunk
 
     lines += ["", f"car1's lifting splats `lss.depth_chunk` = {depth_chunk(naive['points'] // d, c)} depth bin(s) at a time "
               f"at these shapes (as many as keep the products within {SPLAT_CHUNK_ELEMENTS:,} values)."]

@@ -15,8 +15,8 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from bench.report import machine_line, write_section
 from car1_model import build_car1, car1_loss, count_parameters
-from car1_model.profiling import meta_model, split_forward
-from car1_model.synthetic import synthetic_batch
+from car1_model.training.profiling import meta_model, split_forward
+from car1_model.network.synthetic import synthetic_batch
 
 FULL_IMAGE = (320, 800)  # CaR1's network input (bottom crop of the resized 1600x900 image)
 RADAR_POINTS = 2000  # about 5 radars x 7 sweeps after the devkit filter

@@ -30,8 +30,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def how_trained(run: Path) -> dict:
     """The run's flips and PTv3 BatchNorm settings, from its folder alone."""
-    from car1_model.config import config_from_dict
-    from car1_model.run_folder import stored_setting
+    from car1_model.network.config import config_from_dict
+    from car1_model.training.run_folder import stored_setting
 
     config = json.loads((run / "config.json").read_text())
     checkpoint = torch.load(run / "best.pt", map_location="cpu", weights_only=True)

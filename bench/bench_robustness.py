@@ -34,7 +34,7 @@ GOAL_CLEAN = 0.05  # clean IoU within this fraction of the no-dropout model's
 def evaluate_model(label: str, checkpoint: Path, store: Path, out: Path, corruptions: str, severities: str,
                    limit: int | None, workers: int, tag: str = "") -> dict:
     from car1_data.training.corruptions import parse_corruptions, parse_severities
-    from car1_model.evaluate import evaluate, save_results
+    from car1_model.training.evaluate import evaluate, save_results
 
     slug = "".join(c if c.isalnum() else "-" for c in label).strip("-") + tag
     start = time.perf_counter()

@@ -35,8 +35,8 @@ def demo(
     from car1_data.store.prepare import PrepareOptions, prepare
     from car1_data.synth import SynthConfig, generate_world
     from car1_data.training.visualize import save_sample_png
-    from car1_model.evaluate import evaluate, format_table, save_results
-    from car1_model.train import TrainConfig, train
+    from car1_model.training.evaluate import evaluate, format_table, save_results
+    from car1_model.training.train import TrainConfig, train
 
     if out.exists() and any(out.iterdir()):
         if not overwrite:

@@ -75,7 +75,7 @@ def train_command(
         # with the agent's store shared, gloo restarts hang or are refused)
         env = {"TORCH_DISABLE_SHARE_RDZV_TCP_STORE": "1", **os.environ}
         raise typer.Exit(subprocess.call(launcher, env=env))
-    from car1_model.train import NonFiniteTrainingError, TrainConfig, train
+    from car1_model.training.train import NonFiniteTrainingError, TrainConfig, train
 
     config = TrainConfig(
         cache=str(cache), out=str(out), preset=preset, mode=mode, image_weights=image_weights, epochs=epochs,
@@ -169,8 +169,8 @@ def eval_command(
     distance, condition and radar history, and at thresholds 0.40 / 0.45 / 0.50; --timing: forward ms per sample and FPS."""
     from car1_data.files import check_writable
     from car1_data.training.corruptions import parse_corruptions, parse_severities
-    from car1_model.evaluate import evaluate, format_table, save_results
-    from car1_model.robustness import format_robustness
+    from car1_model.training.evaluate import evaluate, format_table, save_results
+    from car1_model.training.robustness import format_robustness
 
     suite = parse_corruptions(corruptions) if corruptions else ()
     levels = parse_severities(severities)

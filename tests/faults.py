@@ -27,12 +27,12 @@ SITECUSTOMIZE = "import tests.faults\ntests.faults.install_from_env()\n"
 
 
 def install_from_env() -> None:
-    """Install the spec once car1_model.train is imported (processes that never train, such
+    """Install the spec once car1_model.training.train is imported (processes that never train, such
     as torchrun's agent, never pay for importing it)."""
     if not os.environ.get(ENV):
         return
     spec = json.loads(os.environ[ENV])
-    if "car1_model.train" in sys.modules:
+    if "car1_model.training.train" in sys.modules:
         install(spec)
     else:
         sys.meta_path.insert(0, _InstallAfterImport(spec))
@@ -43,7 +43,7 @@ class _InstallAfterImport(importlib.abc.MetaPathFinder):
         self.spec = spec
 
     def find_spec(self, name, path, target=None):
-        if name != "car1_model.train":
+        if name != "car1_model.training.train":
             return None
         sys.meta_path.remove(self)
         module_spec = importlib.util.find_spec(name)
@@ -74,8 +74,8 @@ def install(spec: dict) -> Callable[[], None]:
     """Patch the trainer as ``spec`` says; returns a function that undoes it."""
     import torch
 
-    import car1_model.config as config
-    import car1_model.train as train
+    import car1_model.network.config as config
+    import car1_model.training.train as train
 
     rank = int(os.environ.get("RANK", "0"))
     restart = int(os.environ.get("TORCHELASTIC_RESTART_COUNT", "0"))
@@ -125,7 +125,7 @@ def install(spec: dict) -> Callable[[], None]:
     patch(torch.nn.utils, "clip_grad_norm_", clip_grad_norm_)
 
     if spec.get("drop_path"):
-        from car1_model.layers import DropPath
+        from car1_model.network.layers import DropPath
 
         tiny = config.PRESETS["tiny"]
         patch(config, "PRESETS", {**config.PRESETS, "tiny": {**tiny, "ptv3": {**tiny["ptv3"], "drop_path": spec["drop_path"]}}})

@@ -85,7 +85,7 @@ def test_bev_flip_and_radar_time_base_reach_their_configs(monkeypatch, tmp_path)
     run); --radar-time-base reaches PrepareOptions (default lidar)."""
     from typer.testing import CliRunner
 
-    import car1_model.train as train_module
+    import car1_model.training.train as train_module
     import cli.prepare_cmd as prepare_module
     from cli.main import app
 

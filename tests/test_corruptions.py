@@ -18,7 +18,7 @@ from car1_data.training.corruptions import (CAMERA_CRASH_DRAWS, CORRUPTIONS, FRA
                                             VELOCITY_NOISE_SIGMA_MS, Corruption, corruption_rng,
                                             low_light, motion_blur, parse_corruptions, parse_severities)
 from car1_data.training.dataset import Car1Dataset
-from car1_model.robustness import resilience
+from car1_model.training.robustness import resilience
 
 ROOT = Path(__file__).resolve().parents[1]
 COL = {name: k for k, name in enumerate(RADAR_POINT_COLUMNS)}
@@ -230,8 +230,8 @@ def _threshold_at_median(checkpoint: Path, store: Path) -> None:
     """Shift a 1-step model's logit bias so that half of a sample's cells are vehicle: IoU > 0,
     and it depends on the inputs (a 1-step model predicts nothing at all)."""
     from car1_data.training.loader import collate
-    from car1_model.car1 import load_checkpoint
-    from car1_model.train import image_aug_for_input_scale
+    from car1_model.training.checkpoints import load_checkpoint
+    from car1_model.training.train import image_aug_for_input_scale
 
     data = torch.load(checkpoint, map_location="cpu", weights_only=True)
     model, _ = load_checkpoint(checkpoint)
@@ -247,7 +247,7 @@ def _threshold_at_median(checkpoint: Path, store: Path) -> None:
 def test_eval_corruptions_end_to_end(train_cache, tmp_path):
     """A tiny fusion checkpoint, 2 samples, two corruptions and the radar dropped at
     severities 1 and 3: JSON, table, gallery; mRR from the JSON's own numbers."""
-    from car1_model.train import train
+    from car1_model.training.train import train
     from tests.test_train import _config
 
     run = tmp_path / "run"

@@ -192,7 +192,7 @@ def test_eval_image_is_the_fixed_resize_and_crop(store, group) -> None:
 
 
 def test_uint8_images_normalised_by_the_model_equal_the_float_images(store) -> None:
-    from car1_model.image_backbone import normalise_images
+    from car1_model.network.image_backbone import normalise_images
 
     as_float = Car1Dataset(store, augment=True, seed=2)
     as_uint8 = Car1Dataset(store, augment=True, seed=2, image_dtype="uint8")

@@ -34,7 +34,7 @@ RANK_SCRIPT = textwrap.dedent(
     import faulthandler, json, os, sys
     faulthandler.dump_traceback_later(float(os.environ["CAR1_TEST_WATCHDOG_S"]), exit=True)
     import torch
-    import car1_model.train as train_module
+    import car1_model.training.train as train_module
     from car1_data.training.dataset import Car1Dataset
     from car1_data.errors import Car1InputError
 
@@ -133,8 +133,8 @@ def test_a_rank_without_validation_samples_nor_radar_points_fusion(cache, tmp_pa
       which any sum would give; predicting every cell (threshold -1) makes each IoU a
       non-zero function of the sample's cells, so a wrong sum shows."""
     from car1_model import load_checkpoint
-    from car1_model import train as train_module
-    from car1_model.metrics import FIXED_COUNTERS, VehicleIoU
+    from car1_model.training import train as train_module
+    from car1_model.training.metrics import FIXED_COUNTERS, VehicleIoU
 
     out = tmp_path / "run"
     config = _config(cache, out, mode="fusion", limit_train=4, max_steps=2, limit_val=1, compile=True,

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from car1_model.metrics import IOU_THRESHOLDS, ThresholdIoU, VehicleIoU
+from car1_model.training.metrics import IOU_THRESHOLDS, ThresholdIoU, VehicleIoU
 
 
 def _naive_iou(probs: list[np.ndarray], targets: list[np.ndarray], valids: list[np.ndarray], t: float) -> float:
@@ -50,7 +50,7 @@ def test_eval_and_training_share_the_cuda_kernel_settings(monkeypatch):
     autotuning and channels_last dense BEV weights, on the CPU nothing. car1 eval calls it
     (train does too), so --timing times the trained kernels."""
     from car1_model import build_car1
-    from car1_model.train import use_fast_cuda_kernels
+    from car1_model.training.train import use_fast_cuda_kernels
 
     model = build_car1("tiny", mode="fusion")
     convs = [m.weight for block in model.dense_bev_modules() for m in block.modules() if isinstance(m, torch.nn.Conv2d)
@@ -71,10 +71,10 @@ def test_eval_reports_thresholds_and_timing(train_cache, tmp_path, monkeypatch):
     model it evaluates went through use_fast_cuda_kernels (a no-op on the CPU)."""
     from typer.testing import CliRunner
 
-    from car1_model import evaluate as evaluate_module
+    from car1_model.training import evaluate as evaluate_module
 
     from car1_model import build_car1, save_checkpoint
-    from car1_model.train import build_loader, to_device
+    from car1_model.training.train import build_loader, to_device
     from cli.main import app
 
     torch.manual_seed(0)
@@ -124,7 +124,7 @@ def test_eval_reports_thresholds_and_timing(train_cache, tmp_path, monkeypatch):
 
 def test_protocol_iou_equals_a_naive_count():
     """ProtocolIoU: vis40 counts only valid cells, all counts the ignored cells as vehicles."""
-    from car1_model.metrics import ProtocolIoU
+    from car1_model.training.metrics import ProtocolIoU
 
     gen = torch.Generator().manual_seed(1)
     metric = ProtocolIoU(("exact", "simplebev"))
@@ -152,7 +152,7 @@ def test_skip_scene_start_leaves_out_the_first_two_samples_of_every_scene(source
     """--skip-scene-start 2 keeps what the CaR1 authors' loader evaluates: every sample but the
     first two of its scene (counted along the devkit's prev links), on both scenes of the cache."""
     from car1_data.store.layout import StoreTables
-    from car1_model.evaluate import positions_after_scene_start
+    from car1_model.training.evaluate import positions_after_scene_start
 
     def scene_position(token: str) -> int:
         k, sample = 0, source_nusc.get("sample", token)

@@ -205,7 +205,7 @@ def _train_args(cache: Path, out: Path, *extra) -> list[str]:
 @pytest.fixture(scope="module")
 def first_epoch(train_cache, tmp_path_factory) -> Path:
     """The run folder after the first epoch (2 steps) of that run, made here: last.pt and best.pt."""
-    from car1_model.train import train
+    from car1_model.training.train import train
     from tests.test_train_faults import _config
 
     out = tmp_path_factory.mktemp("first_epoch") / "run"

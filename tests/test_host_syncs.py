@@ -9,7 +9,7 @@ methods and torch functions that synchronise on CUDA, and one training step of `
 of the ``full`` preset's PTv3 run under it.
 
 The bound, per optimiser step (see docs/model.md):
-- 2 at the step boundary (car1_model.train): ``agree_any``'s one read of the skip / save
+- 2 at the step boundary (car1_model.training.train): ``agree_any``'s one read of the skip / save
   flags, and rank 0's one read of the logged loss parts and grad norm;
 - 1 per micro-batch with radar points: PTv3's ``measure_levels`` reads every level's voxels
   per sample at once (the data-dependent sizes of the batch), reused by all blocks.
@@ -30,13 +30,13 @@ import pytest
 import torch
 
 from car1_model import build_car1, car1_loss
-from car1_model.config import preset
-from car1_model.distributed import agree_any, seed_stochastic_layers
-from car1_model.radar_bev import RadarBranch
-from car1_model.synthetic import synthetic_batch
-from car1_model.train import lr_factor, snapshot_buffers, to_device
+from car1_model.network.config import preset
+from car1_model.training.distributed import agree_any, seed_stochastic_layers
+from car1_model.network.radar_bev import RadarBranch
+from car1_model.network.synthetic import synthetic_batch
+from car1_model.training.train import lr_factor, snapshot_buffers, to_device
 
-STEP_BOUNDARY_SYNCS = 2  # agree_any + the logged values (car1_model/train.py)
+STEP_BOUNDARY_SYNCS = 2  # agree_any + the logged values (car1_model/training/train.py)
 PTV3_SYNCS_PER_BATCH = 1  # measure_levels
 
 
@@ -148,7 +148,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def train_step(model: torch.nn.Module, loss_of: Callable, micro_batches: list[dict], counter: HostSyncCounter) -> dict:
-    """One optimiser step the way car1_model.train.train takes it (one process): micro-batches
+    """One optimiser step the way car1_model.training.train.train takes it (one process): micro-batches
     to the device, forward, loss, backward, then at the boundary the grad clip, the one
     agree_any read, rank 0's one read of the logged values, AdamW and the schedule."""
     device = torch.device("cpu")
@@ -280,7 +280,7 @@ def test_cuda_sync_counter_counts_the_warnings_of_sync_debug_mode():
     warnings of the same text (the device is not here)."""
     import warnings
 
-    from car1_model.profiling import CUDA_SYNC_WARNING, CudaSyncCounter
+    from car1_model.training.profiling import CUDA_SYNC_WARNING, CudaSyncCounter
 
     modes = []
     counter = CudaSyncCounter(2, set_mode=modes.append)

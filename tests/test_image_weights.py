@@ -15,9 +15,9 @@ from safetensors.torch import save_file
 
 from car1_data.errors import Car1InputError
 from car1_model import preset
-from car1_model.config import ImageBackboneConfig
-from car1_model.image_backbone import create_backbone
-from car1_model.image_weights import ImageWeights, resolve_image_weights
+from car1_model.network.config import ImageBackboneConfig
+from car1_model.network.image_backbone import create_backbone
+from car1_model.network.image_weights import ImageWeights, resolve_image_weights
 
 B0 = ImageBackboneConfig(name="efficientvit_b0", pretrained="")
 B0_TAG = "efficientvit_b0.r224_in1k"
@@ -129,7 +129,7 @@ def test_hub_probe_that_hangs_is_cut_off(tmp_path, monkeypatch):
     """Online but the hub never answers (e.g. a DNS lookup that hangs): bounded, one line."""
     import huggingface_hub
 
-    import car1_model.image_weights as iw
+    import car1_model.network.image_weights as iw
 
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path))
     monkeypatch.setenv("HF_HUB_OFFLINE", "0")

@@ -7,8 +7,8 @@ import sys
 import pytest
 import torch
 
-from car1_model import layers
-from car1_model.layers import Conv2d, DropPath
+from car1_model.network import layers
+from car1_model.network.layers import Conv2d, DropPath
 
 
 def test_drop_path_drops_whole_rows_and_keeps_the_expectation():
@@ -28,7 +28,7 @@ def test_drop_path_drops_whole_rows_and_keeps_the_expectation():
 
 def test_the_trainer_imports_without_timm():
     """A radar-only process (every torchrun worker of a radar run) never pays timm's import."""
-    code = "import sys, car1_model.train; print('timm' in sys.modules, 'torchvision' in sys.modules)"
+    code = "import sys, car1_model.training.train; print('timm' in sys.modules, 'torchvision' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.split() == ["False", "False"]
 

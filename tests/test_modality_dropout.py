@@ -17,10 +17,10 @@ from car1_data.errors import Car1InputError
 from car1_data.training.augment import MODALITY_DROPOUT_STREAM, draw_modality_dropout
 from car1_data.training.dataset import Car1Dataset
 from car1_data.training.loader import collate
-from car1_model.car1 import CaR1
-from car1_model.config import preset
-from car1_model.synthetic import synthetic_batch
-from car1_model.train import train
+from car1_model.network.car1 import CaR1
+from car1_model.network.config import preset
+from car1_model.network.synthetic import synthetic_batch
+from car1_model.training.train import train
 from tests import faults
 from tests.test_train import _config as tiny_run_config
 from tests.test_train_faults import TIMEOUT, _assert_same_state, _cli, _rows, kill_9_at_step
@@ -168,7 +168,7 @@ def test_kill_9_with_modality_dropout_continues_exactly(cache, tmp_path, one_thr
 DDP_SCRIPT = textwrap.dedent(
     """
     import json, os, sys
-    import car1_model.train as train_module
+    import car1_model.training.train as train_module
     config, report = json.loads(sys.argv[1]), sys.argv[2]
     fed = []
     real_to_device = train_module.to_device

@@ -10,12 +10,12 @@ import torch
 import torch.nn.functional as F
 
 from car1_data.conventions import GRID_200, GRID_256
-from car1_model.config import FusionConfig, HeadConfig, RadarBevConfig, UNetConfig
-from car1_model.fusion import build_fusion
-from car1_model.heads import SegmentationHead
-from car1_model.losses import smp_dice
-from car1_model.radar_bev import build_radar_neck
-from car1_model.unet import build_decoder
+from car1_model.network.config import FusionConfig, HeadConfig, RadarBevConfig, UNetConfig
+from car1_model.network.fusion import build_fusion
+from car1_model.network.heads import SegmentationHead
+from car1_model.training.losses import smp_dice
+from car1_model.network.radar_bev import build_radar_neck
+from car1_model.network.unet import build_decoder
 
 
 def randomise_norms(module: torch.nn.Module, seed: int) -> torch.nn.Module:

@@ -9,13 +9,13 @@ import torch
 
 from car1_data.errors import Car1InputError
 from car1_model import build_car1, car1_loss, count_parameters, load_checkpoint, preset, save_checkpoint
-from car1_model.car1 import CameraBranch
-from car1_model.config import PROSE_CAMERA, ImageBackboneConfig, config_from_dict, config_to_dict
-from car1_model.deformable_attention import MSDeformAttention
-from car1_model.image_backbone import create_backbone
-from car1_model.losses import masked_bce, masked_dice
-from car1_model.profiling import meta_model, split_forward
-from car1_model.synthetic import synthetic_batch
+from car1_model.network.car1 import CameraBranch
+from car1_model.network.config import PROSE_CAMERA, ImageBackboneConfig, config_from_dict, config_to_dict
+from car1_model.network.deformable_attention import MSDeformAttention
+from car1_model.network.image_backbone import create_backbone
+from car1_model.training.losses import masked_bce, masked_dice
+from car1_model.training.profiling import meta_model, split_forward
+from car1_model.network.synthetic import synthetic_batch
 
 IMAGE = (64, 160)
 # The authors' network (santimontiel/bevradar, configs/models/camera_radar.yaml), counted from
@@ -170,7 +170,7 @@ def test_radar_voxelisation_is_queued_before_the_camera_branch_same_outputs(smal
 def test_full_preset_bev_blocks_have_the_authors_parameter_counts():
     """Each BEV-side block of ``full`` at full width, counted on the meta device; the fusion with
     the authors' 80 camera channels (the LSS view transform's output)."""
-    from car1_model.fusion import build_fusion
+    from car1_model.network.fusion import build_fusion
 
     cfg = preset("full")
     with torch.device("meta"):
@@ -365,7 +365,7 @@ def test_backbone_weight_errors_are_clear(tmp_path, monkeypatch):
 def test_untrained_model_predicts_the_prior_and_reads_uint8_images(small_batch):
     """The heads start at the configured prior (RetinaNet-style bias), and uint8 RGB images give
     the outputs of their ImageNet-normalised float version."""
-    from car1_model.image_backbone import normalise_images
+    from car1_model.network.image_backbone import normalise_images
 
     model = tiny("camera").eval()
     mean = torch.tensor([0.485, 0.456, 0.406]).view(3, 1, 1)

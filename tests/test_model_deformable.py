@@ -5,8 +5,8 @@ import math
 
 import torch
 
-from car1_model.deformable_attention import DeformableEncoder, MSDeformAttention, ms_deform_attn_sample, reference_points
-from car1_model.config import DeformableConfig
+from car1_model.network.deformable_attention import DeformableEncoder, MSDeformAttention, ms_deform_attn_sample, reference_points
+from car1_model.network.config import DeformableConfig
 
 
 def naive_bilinear(value: torch.Tensor, x: float, y: float) -> torch.Tensor:

@@ -6,11 +6,11 @@ import numpy as np
 import torch
 
 from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256
-from car1_model.config import ViewTransformConfig
-from car1_model.geometry import bev_cell_centres, bev_cell_index, z_bin_centres
-from car1_model.heads import GridResample
-from car1_model.synthetic import synthetic_batch
-from car1_model.view_transform import ViewTransform
+from car1_model.network.config import ViewTransformConfig
+from car1_model.network.geometry import bev_cell_centres, bev_cell_index, z_bin_centres
+from car1_model.network.heads import GridResample
+from car1_model.network.synthetic import synthetic_batch
+from car1_model.network.view_transform import ViewTransform
 from test_model_car1 import one_torch_thread  # noqa: F401  (autouse: one torch thread on the shared cores)
 
 IMAGE = (64, 160)  # stride-8 features: 8 x 20

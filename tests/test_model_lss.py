@@ -1,4 +1,4 @@
-"""LSS lifting (car1_model/lss.py) against naive references: the splat against a materialised
+"""LSS lifting (car1_model/network/lss.py) against naive references: the splat against a materialised
 outer product summed point by point (forward and gradients, float64), the frustum against a
 float64 numpy projection back into the images, the cells against the conventions module, the
 whole transform against a numpy lift-splat; and the authors' neck and self-attention blocks."""
@@ -12,12 +12,12 @@ import torch
 import torch.nn.functional as F
 
 from car1_data.conventions import GRID_256
-from car1_model import lss
-from car1_model.config import DeformableConfig, ViewTransformConfig, preset
-from car1_model.deformable_attention import FeaturePyramidAttention, MSDeformAttention, reference_points
-from car1_model.image_backbone import LSSFPN
-from car1_model.lss import LSSTransform, cell_index, feature_pixel_centres, frustum_points, frustum_rays, splat
-from car1_model.synthetic import synthetic_batch
+from car1_model.network import lss
+from car1_model.network.config import DeformableConfig, ViewTransformConfig, preset
+from car1_model.network.deformable_attention import FeaturePyramidAttention, MSDeformAttention, reference_points
+from car1_model.network.image_backbone import LSSFPN
+from car1_model.network.lss import LSSTransform, cell_index, feature_pixel_centres, frustum_points, frustum_rays, splat
+from car1_model.network.synthetic import synthetic_batch
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

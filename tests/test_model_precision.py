@@ -19,11 +19,11 @@ import torch
 import torch.nn.functional as F
 
 from car1_model import build_car1
-from car1_model import deformable_attention
-from car1_model.config import preset
-from car1_model.deformable_attention import MSDeformAttention, build_deformable
-from car1_model.heads import GridResample, SegmentationHead
-from car1_model.synthetic import synthetic_batch
+from car1_model.network import deformable_attention
+from car1_model.network.config import preset
+from car1_model.network.deformable_attention import MSDeformAttention, build_deformable
+from car1_model.network.heads import GridResample, SegmentationHead
+from car1_model.network.synthetic import synthetic_batch
 
 REL_TOL = 0.02
 GRID_256_HALF_EXTENT_M = 51.2  # normalised coordinate 1 = 51.2 m on the 256 grid (0.4 m x 128)

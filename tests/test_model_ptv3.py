@@ -11,8 +11,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from car1_model.config import PTv3Config, preset
-from car1_model.ptv3 import (
+from car1_model.network.config import PTv3Config, preset
+from car1_model.network.ptv3 import (
     PointTransformerV3,
     SerializedAttention,
     SubMConv3d,
@@ -347,7 +347,7 @@ def test_no_points_gives_zeros_with_a_zero_gradient_for_every_parameter():
     """A batch without radar points (a DDP rank can get one) outputs the zeros it always did,
     yet every PTv3 parameter receives an exactly zero gradient, so DDP's reducer, which waits
     for a gradient of every parameter on every rank, completes on that rank too."""
-    from car1_model.radar_bev import RadarBranch
+    from car1_model.network.radar_bev import RadarBranch
 
     torch.manual_seed(0)
     cfg = preset("tiny")
@@ -384,9 +384,9 @@ def test_point_batchnorms_take_the_authors_eps_and_momentum_and_older_configs_ke
     training forward moves the running statistics by 1 % of the batch's, by hand. A checkpoint's
     config from before the fields is read with torch's 1e-5 / 0.1 (what it was trained with), and
     the state dicts of both are the same keys and shapes: either loads into the other."""
-    from car1_model.car1 import CaR1
-    from car1_model.config import config_from_dict, config_to_dict
-    from car1_model.ptv3 import PointBatchNorm
+    from car1_model.network.car1 import CaR1
+    from car1_model.network.config import config_from_dict, config_to_dict
+    from car1_model.network.ptv3 import PointBatchNorm
 
     def point_norms(model):
         return [m for m in model.modules() if isinstance(m, PointBatchNorm)]

@@ -146,7 +146,7 @@ def test_sweep_dropout_leaves_the_augmentation_stream_alone(history_cache):
 
 
 def test_gallery_picks_put_the_first_frame_beside_a_full_history():
-    from car1_model.evaluate import gallery_picks
+    from car1_model.training.evaluate import gallery_picks
 
     assert gallery_picks([1, 7, 7, 7, 7, 7, 7, 7, 7, 7, 7, 7], 6) == [0, 1, 2, 4, 6, 8]
     assert gallery_picks([7, 7, 7, 1, 7, 7], 3) == [3, 0, 2]
@@ -154,7 +154,7 @@ def test_gallery_picks_put_the_first_frame_beside_a_full_history():
 
 
 def _naive_bins(model, store: Path, radar_sweeps: int | None, bins: list[str]) -> dict[str, float]:
-    from car1_model.train import build_loader, to_device
+    from car1_model.training.train import build_loader, to_device
 
     loader = build_loader(store, augment=False, batch_size=1, shuffle=False, drop_last=False, workers=0, seed=0,
                           radar_filter="devkit", input_scale=0.2, radar_sweeps=radar_sweeps)
@@ -176,7 +176,7 @@ def test_eval_reports_iou_by_radar_history_and_with_k_sweeps(history_cache, tmp_
     from typer.testing import CliRunner
 
     from car1_model import build_car1, save_checkpoint
-    from car1_model.train import build_loader, to_device
+    from car1_model.training.train import build_loader, to_device
     from cli.main import app
 
     torch.manual_seed(0)
@@ -225,7 +225,7 @@ def test_eval_reports_iou_by_radar_history_and_with_k_sweeps(history_cache, tmp_
 
 def test_sweep_dropout_is_part_of_the_run_identity(tmp_path):
     """A run folder from before --sweep-dropout resumes as 0 and refuses 0.5."""
-    from car1_model.run_folder import CHECKPOINT_FORMAT, RUN_SETTINGS, checkpoint_to_resume
+    from car1_model.training.run_folder import CHECKPOINT_FORMAT, RUN_SETTINGS, checkpoint_to_resume
 
     assert "sweep_dropout" in RUN_SETTINGS
     old = tmp_path / "old"
@@ -249,7 +249,7 @@ def _radar_by_token(loader, epoch: int) -> dict[str, np.ndarray]:
 def test_sweep_dropout_under_ddp_gives_each_sample_what_one_process_gives_it(history_cache):
     """Two ranks' training loaders (rank 1 in a worker process) cut each sample's radar as the one
     process loader does: the draw depends on (seed, epoch, index), never on rank or worker."""
-    from car1_model.train import build_loader
+    from car1_model.training.train import build_loader
 
     options = dict(augment=True, batch_size=1, shuffle=True, drop_last=True, seed=3, radar_filter="devkit",
                    input_scale=0.2, sweep_dropout=0.5)
@@ -267,7 +267,7 @@ def test_sweep_dropout_under_ddp_gives_each_sample_what_one_process_gives_it(his
 def test_kill_9_with_sweep_dropout_then_the_same_command_continues_exactly(history_cache, tmp_path, one_thread):
     """car1 train --sweep-dropout 0.5 (radar mode, a loader worker process): kill -9 one step
     into epoch 2, the same command again: the weights equal an uninterrupted run's."""
-    from car1_model.train import train
+    from car1_model.training.train import train
     from tests import faults
     from tests.test_train_faults import ROOT, TIMEOUT, _assert_same_state, _cli, _config, _rows, _wait_for_step
 

@@ -51,3 +51,28 @@ def test_no_real_nuscenes_files_are_tracked():
     files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
     real = [f for f in files if f.endswith((".pcd", ".jpg")) or "n008-" in f or "n015-" in f]
     assert not real, real
+
+
+def test_stages_import_downwards_only():
+    """car1_data never imports car1_model; car1_model.network never imports car1_model.training
+    (one way through the house: data -> network -> training)."""
+    import ast
+
+    def imported_modules(path: Path) -> set[str]:
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                found.update(alias.name for alias in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                found.add(node.module)
+            elif isinstance(node, ast.ImportFrom) and node.level == 2 and node.module:
+                found.add("car1_model." + node.module)  # from ..training.x inside car1_model/<stage>/
+        return found
+
+    checked = 0
+    for package, forbidden in (("car1_data", "car1_model"), ("car1_model/network", "car1_model.training")):
+        for path in (ROOT / package).rglob("*.py"):
+            checked += 1
+            wrong = sorted(m for m in imported_modules(path) if m == forbidden or m.startswith(forbidden + "."))
+            assert not wrong, f"{path.relative_to(ROOT)} imports {wrong}: stages import downwards only"
+    assert checked > 30

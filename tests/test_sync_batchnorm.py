@@ -14,9 +14,9 @@ import torch
 from torch import nn
 
 from car1_model import build_car1
-from car1_model.ptv3 import PointBatchNorm
-from car1_model.sync_batchnorm import BEV_PARTS, IMAGE_PARTS, SyncBatchNorm, convert_sync_batchnorm
-from car1_model.synthetic import synthetic_batch
+from car1_model.network.ptv3 import PointBatchNorm
+from car1_model.training.sync_batchnorm import BEV_PARTS, IMAGE_PARTS, SyncBatchNorm, convert_sync_batchnorm
+from car1_model.network.synthetic import synthetic_batch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -305,8 +305,8 @@ def test_sync_bn_option_refuses_unknown_scopes(tmp_path):
     from typer.testing import CliRunner
 
     from car1_data.errors import Car1InputError
-    from car1_model.run_folder import RUN_SETTINGS
-    from car1_model.train import TrainConfig, check_train_options
+    from car1_model.training.run_folder import RUN_SETTINGS
+    from car1_model.training.train import TrainConfig, check_train_options
     from cli.main import app
 
     result = CliRunner().invoke(app, ["train", "--cache", str(tmp_path), "--out", str(tmp_path / "run"), "--sync-bn", "half"])
@@ -319,7 +319,7 @@ def test_sync_bn_option_refuses_unknown_scopes(tmp_path):
 
 def test_a_run_from_before_sync_bn_resumes_and_a_changed_scope_is_refused(tmp_path):
     from car1_data.errors import Car1InputError
-    from car1_model.run_folder import CHECKPOINT_FORMAT, checkpoint_to_resume
+    from car1_model.training.run_folder import CHECKPOINT_FORMAT, checkpoint_to_resume
 
     identity = {"preset": "tiny", "sync_bn": "bev", "seed": 0}
     older = {k: v for k, v in identity.items() if k != "sync_bn"}  # written before --sync-bn existed

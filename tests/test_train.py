@@ -15,8 +15,8 @@ import pytest
 import torch
 
 from car1_data.errors import Car1InputError
-from car1_model.metrics import VehicleIoU, distance_band_masks, trivial_iou
-from car1_model.train import TrainConfig, lr_factor, train
+from car1_model.training.metrics import VehicleIoU, distance_band_masks, trivial_iou
+from car1_model.training.train import TrainConfig, lr_factor, train
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -71,7 +71,7 @@ def test_device_image_warp_trains_like_the_loader_warp(cache, tmp_path):
 DDP_SCRIPT = textwrap.dedent(
     """
     import json, os, sys
-    from car1_model.train import TrainConfig, train
+    from car1_model.training.train import TrainConfig, train
     config = TrainConfig(**json.loads(sys.argv[1]))
     result = train(config)
     with open(os.path.join(sys.argv[2], f"rank{result['rank']}.json"), "w") as f:
@@ -104,8 +104,8 @@ def test_ddp_two_processes_equal_one_process_on_the_global_batch(cache, tmp_path
     assert ranks[0]["first_step_tokens"] != ranks[1]["first_step_tokens"]  # ranks see different data
     assert sorted(ranks[0]["first_step_tokens"] + ranks[1]["first_step_tokens"]) == sorted(single["first_step_tokens"])
     a, b = _params(tmp_path / "ddp" / "last.pt"), _params(tmp_path / "single" / "last.pt")
-    from car1_model.car1 import CaR1
-    from car1_model.config import preset
+    from car1_model.network.car1 import CaR1
+    from car1_model.network.config import preset
 
     # parameters, not BatchNorm running statistics: DDP keeps rank 0's buffers by design.
     # Adam's first step is lr * g / (|g| + eps): where a gradient is ~0, rounding in the
@@ -137,7 +137,7 @@ def test_a_cuda_rank_binds_its_gpu_before_the_process_group(monkeypatch):
     device_id, a plain barrier."""
     import torch.distributed as dist
 
-    from car1_model import distributed
+    from car1_model.training import distributed
 
     calls = []
     monkeypatch.setattr(torch.cuda, "set_device", lambda device: calls.append(("set_device", device)))
@@ -183,8 +183,8 @@ def test_vehicle_iou_protocols_by_hand():
 def test_labels_option_is_part_of_the_run_identity(tmp_path):
     """--labels: a new run defaults to bevradar; a resumed run keeps its own when --labels is not
     given and refuses another; a run folder from before the option resumes as exact."""
-    from car1_model.run_folder import CHECKPOINT_FORMAT, checkpoint_to_resume
-    from car1_model.train import run_label_protocol
+    from car1_model.training.run_folder import CHECKPOINT_FORMAT, checkpoint_to_resume
+    from car1_model.training.train import run_label_protocol
 
     def folder(name: str, identity: dict) -> Path:
         (tmp_path / name).mkdir()
@@ -209,7 +209,7 @@ def test_eval_command_and_bad_input(cache, tmp_path, monkeypatch):
     import zarr
     from typer.testing import CliRunner
 
-    import car1_model.train as train_module
+    import car1_model.training.train as train_module
     from cli.main import app
 
     seen = []  # what the loss was given: its ignored cells are SimpleBEV's (every visibility-1 box cell)
@@ -312,8 +312,8 @@ class _RunsACommand:
 def test_checkpoints_hold_tensors_and_plain_values_only(tmp_path):
     """What the trainer saves goes through plain_checkpoint: numpy values become tensors and
     Python numbers, any other object is refused before the file is written."""
-    from car1_model.checkpoint_data import plain_checkpoint, read_checkpoint
-    from car1_model.run_folder import save_atomically
+    from car1_model.training.checkpoints import plain_checkpoint, read_checkpoint
+    from car1_model.training.run_folder import save_atomically
 
     state = np.random.RandomState(3).get_state()  # ('MT19937', uint32 array, pos, has_gauss, cached)
     payload = {"best_iou": np.float64(12.5), "rng": state, "where": tmp_path, "steps": [np.int64(3), 4]}
@@ -375,8 +375,8 @@ def test_run_identity_records_the_recipe_and_refuses_another_by_name(tmp_path):
     from dataclasses import fields
 
     from car1_data.training.augment import BevAugConfig, ImageAugConfig
-    from car1_model.run_folder import CHECKPOINT_FORMAT, RECIPE_CONSTANTS, RUN_SETTINGS, checkpoint_to_resume, run_identity
-    from car1_model.train import run_setting, sample_recipe
+    from car1_model.training.run_folder import CHECKPOINT_FORMAT, RECIPE_CONSTANTS, RUN_SETTINGS, checkpoint_to_resume, run_identity
+    from car1_model.training.train import run_setting, sample_recipe
 
     store = tmp_path / "train.zarr"
     store.mkdir()

@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from car1_data.errors import Car1InputError
-from car1_model.train import TrainConfig, train
+from car1_model.training.train import TrainConfig, train
 from tests import faults
 from tests.test_train import _config as tiny_run_config
 

@@ -23,7 +23,7 @@ from car1_data.errors import Car1InputError
 from car1_data.files import write_atomically, write_text_atomically
 from car1_data.store.layout import read_car1_attrs, stored_content_options
 
-from .checkpoint_data import plain_checkpoint, read_checkpoint
+from .checkpoints import plain_checkpoint, read_checkpoint
 
 # TrainConfig fields that define the run: the model, the data, the global sample order and the
 # schedule. A resume must agree on all of them. The others (workers, loader, device, image warp,

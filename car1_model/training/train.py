@@ -34,11 +34,11 @@ from car1_data.training.loader import WORKER_TYPES, make_loader
 from car1_data.store.layout import readable_store_attrs
 from car1_data.training.radar_history import check_sweep_dropout
 
-from .car1 import CaR1, count_parameters
-from .config import config_from_dict, config_to_dict, preset
+from car1_model.network.car1 import CaR1, count_parameters
+from car1_model.network.config import config_from_dict, config_to_dict, preset
 from .distributed import agree_any, barrier, init_distributed, rank_device, seed_stochastic_layers
 from .profiling import CudaSyncCounter
-from .image_weights import resolve_image_weights
+from car1_model.network.image_weights import resolve_image_weights
 from .losses import car1_loss
 from .metrics import VehicleIoU
 from .run_folder import (CHECKPOINT_FORMAT, MetricsLog, check_finite_state, checkpoint_to_resume, run_identity,
@@ -364,6 +364,131 @@ def resumed_micro_position(checkpoint: dict[str, Any], batch_size: int, world: i
     return samples // (batch_size * world)
 
 
+# --------------------------------------------------------------------------- the steps
+
+
+@dataclass
+class RunPosition:
+    """Where the run is: with the weights, optimiser and schedule, all that exact resume restores."""
+
+    step: int = 0  # optimiser steps taken
+    epoch: int = 0
+    micro_done: int = 0  # this rank's micro-batches of the epoch trained on
+    best_iou: float = -1.0
+    skipped: int = 0  # steps skipped for a non-finite loss or gradient, in all
+    bad_in_a_row: int = 0
+
+    @classmethod
+    def of_checkpoint(cls, checkpoint: dict[str, Any] | None, batch_size: int, world: int) -> "RunPosition":
+        if checkpoint is None:
+            return cls()
+        return cls(step=checkpoint["step"], epoch=checkpoint["epoch"],
+                   micro_done=resumed_micro_position(checkpoint, batch_size, world), best_iou=checkpoint["best_iou"],
+                   skipped=checkpoint["skipped_steps"], bad_in_a_row=checkpoint["bad_steps_in_a_row"])
+
+
+class StepTotals:
+    """One optimiser step's totals over its micro-batches: the losses as tensors (no host sync
+    before the step's end), whether all were finite, samples seen, time waited for data."""
+
+    def __init__(self, device: torch.device, start: float | None = None):
+        self.parts: dict[str, torch.Tensor] = {}
+        self.finite = torch.ones((), dtype=torch.bool, device=device)
+        self.samples, self.waited = 0, 0.0
+        reset_peak_memory(device)
+        self.start = time.perf_counter() if start is None else start
+
+    def add(self, losses: dict[str, torch.Tensor], samples: int, accumulation: int) -> None:
+        self.finite &= torch.isfinite(losses["total"].detach())
+        for name, value in losses.items():
+            self.parts[name] = self.parts.get(name, 0.0) + value.detach().float() / accumulation
+        self.samples += samples
+
+    def values(self, grad_norm: torch.Tensor) -> dict[str, float]:
+        """The step's losses and gradient norm as numbers (one host read)."""
+        logged = {**self.parts, "grad_norm": grad_norm.detach().float()}
+        return dict(zip(logged, torch.stack(list(logged.values())).tolist()))
+
+
+def forward_backward(net: torch.nn.Module, batch: dict[str, Any], loss_cfg, accumulation: int, *, no_sync: bool,
+                     device_type: str, amp_dtype) -> dict[str, torch.Tensor]:
+    """One micro-batch: forward, loss, backward of its share of the step's loss. Always
+    backward (a rank that skipped it would hang DDP); ``no_sync``: gradients are not
+    all-reduced yet (not the step's last micro-batch)."""
+    with net.no_sync() if no_sync else contextlib.nullcontext():
+        with torch.autocast(device_type, dtype=amp_dtype, enabled=amp_dtype is not None):
+            outputs = net(batch)
+        losses = car1_loss(outputs, batch, loss_cfg)
+        (losses["total"] / accumulation).backward()
+    return losses
+
+
+def take_step(optimizer: torch.optim.Optimizer, scheduler, run: RunPosition) -> float:
+    """The optimiser and schedule step; the learning rate it used."""
+    lr = scheduler.get_last_lr()[0]
+    optimizer.step()
+    optimizer.zero_grad(set_to_none=True)
+    scheduler.step()
+    run.step, run.bad_in_a_row = run.step + 1, 0
+    return lr
+
+
+def skip_step(optimizer: torch.optim.Optimizer, model: torch.nn.Module, buffers: list[torch.Tensor], run: RunPosition,
+              max_bad_steps: int, log: "MetricsLog | None", values: dict[str, float] | None, micro: int, out: Path) -> None:
+    """A non-finite loss or gradient on some rank: no optimiser or scheduler update and the
+    buffers put back, so the weights stay the last good ones; too many in a row stop the run."""
+    optimizer.zero_grad(set_to_none=True)
+    restore_buffers(model, buffers)
+    run.skipped, run.bad_in_a_row = run.skipped + 1, run.bad_in_a_row + 1
+    if log:
+        log.write({"kind": "skipped", "step": run.step, "epoch": run.epoch, "micro": micro, **values,
+                   "skipped_steps": run.skipped, "in_a_row": run.bad_in_a_row})
+        tqdm.write(f"step {run.step + 1}: non-finite loss or gradient, step skipped ({run.bad_in_a_row} in a row, "
+                   f"{run.skipped} in all)")
+    if run.bad_in_a_row >= max_bad_steps:
+        raise NonFiniteTrainingError(
+            f"{run.bad_in_a_row} optimiser steps in a row had a non-finite loss or gradient (epoch {run.epoch}, "
+            f"after step {run.step}); {out / 'last.pt'} holds the last good state. Check the data "
+            "(car1 inspect --verify), lower --lr or use --amp off, then run the same command again")
+
+
+def train_row(run: RunPosition, lr: float, values: dict[str, float], totals: StepTotals, now: float,
+              device: torch.device, syncs: int | None) -> dict[str, Any]:
+    """metrics.jsonl's row for a step taken."""
+    row = {"kind": "train", "step": run.step, "epoch": run.epoch, "lr": lr, **values,
+           "samples_per_s": totals.samples / max(now - totals.start, 1e-9),
+           "data_wait_s": totals.waited, "step_s": now - totals.start}
+    if device.type == "cuda":  # this step's peak (reset at each step's start)
+        row["peak_memory_gib"] = torch.cuda.max_memory_allocated(device) / 2**30
+    if syncs is not None:
+        row["cuda_syncs"] = syncs
+    return row
+
+
+def checkpoint_payload(model: CaR1, cfg: TrainConfig, identity: dict[str, Any], image_weights: dict[str, Any],
+                       optimizer: torch.optim.Optimizer, scheduler, run: RunPosition, per_step: int,
+                       metrics_rows: int) -> dict[str, Any]:
+    """Everything exact resume needs; the global RNG is not among it (see seed_stochastic_layers)."""
+    check_finite_state(model)
+    return {"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "config": config_to_dict(model.cfg),
+            "train_config": asdict(cfg), "run_identity": identity, "image_weights": image_weights,
+            "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "step": run.step,
+            "epoch": run.epoch, "samples_done": run.micro_done * per_step, "best_iou": run.best_iou,
+            "skipped_steps": run.skipped, "bad_steps_in_a_row": run.bad_in_a_row, "metrics_rows": metrics_rows,
+            "grids": {g.name: g.describe() for g in (GRID_200, GRID_256)}}
+
+
+def record_validation(log: "MetricsLog | None", run: RunPosition, results: dict[str, float]) -> bool:
+    """The epoch's validation row and line; keeps the best IoU. True when it improved."""
+    if log:
+        log.write({"kind": "val", "step": run.step, "epoch": run.epoch, **results})
+        tqdm.write(f"epoch {run.epoch}: val vehicle IoU {results.get('vehicle', float('nan')):.2f}")
+    improved = results.get("vehicle", -1.0) > run.best_iou
+    if improved:
+        run.best_iou = results["vehicle"]
+    return improved
+
+
 # --------------------------------------------------------------------------- training
 
 
@@ -397,7 +522,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     master = rank == 0
     device = rank_device(device_type, local_rank)  # current already (init_distributed)
     accumulation = accumulation_steps(cfg.effective_batch, cfg.batch_size, world)
-    micro_done = 0 if checkpoint is None else resumed_micro_position(checkpoint, cfg.batch_size, world)
+    run = RunPosition.of_checkpoint(checkpoint, cfg.batch_size, world)
     if master:
         out.mkdir(parents=True, exist_ok=True)
         # how the run is trained, readable without car1: the options, everything that makes its
@@ -432,14 +557,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         model = convert_sync_batchnorm(model, cfg.sync_bn)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, total_steps, warmup_steps))
-    step, epoch, best_iou, skipped, bad_in_a_row = 0, 0, -1.0, 0, 0
     first_step_tokens: list[str] = []  # what this rank trained on in its first step (tests: ranks differ)
     if checkpoint is not None:
         model.load_state_dict(checkpoint["model"])
         optimizer.load_state_dict(checkpoint["optimizer"])
         scheduler.load_state_dict(checkpoint["scheduler"])
-        step, epoch, best_iou = checkpoint["step"], checkpoint["epoch"], checkpoint["best_iou"]
-        skipped, bad_in_a_row = checkpoint["skipped_steps"], checkpoint["bad_steps_in_a_row"]
     use_fast_cuda_kernels(model, device)
     if cfg.compile:
         model.compile_bev(backend=cfg.compile_backend)
@@ -455,126 +577,76 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
               + (f" (stopping at {stop_at})" if stop_at < total_steps else "")
               + (f", radar sweep dropout {cfg.sweep_dropout:g}" if cfg.sweep_dropout else ""))
         if checkpoint is not None:
-            print(f"resuming {out / 'last.pt'}: step {step}, epoch {epoch}, {checkpoint['samples_done']} samples into the epoch")
+            print(f"resuming {out / 'last.pt'}: step {run.step}, epoch {run.epoch}, {checkpoint['samples_done']} samples "
+                  "into the epoch")
 
     log = MetricsLog(out, keep_rows=checkpoint["metrics_rows"] if checkpoint else 0,
-                     purge_step=step + 1 if checkpoint else None) if master else None
+                     purge_step=run.step + 1 if checkpoint else None) if master else None
     if log and checkpoint is not None:
-        log.write({"kind": "resume", "step": step, "epoch": epoch, "samples_done": checkpoint["samples_done"],
+        log.write({"kind": "resume", "step": run.step, "epoch": run.epoch, "samples_done": checkpoint["samples_done"],
                    "processes": world, "restart": int(os.environ.get("TORCHELASTIC_RESTART_COUNT", "0"))})
 
     def save(name: str) -> None:
-        """Everything exact resume needs; the global RNG is not among it (see seed_stochastic_layers)."""
-        if not master:
-            return
-        check_finite_state(model)
-        payload = {"format": CHECKPOINT_FORMAT, "model": model.state_dict(), "config": config_to_dict(model.cfg),
-                   "train_config": asdict(cfg), "run_identity": identity, "image_weights": image_weights,
-                   "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "step": step,
-                   "epoch": epoch, "samples_done": micro_done * per_step, "best_iou": best_iou,
-                   "skipped_steps": skipped, "bad_steps_in_a_row": bad_in_a_row, "metrics_rows": log.rows,
-                   "grids": {g.name: g.describe() for g in (GRID_200, GRID_256)}}
-        save_atomically(payload, out / name)
+        if master:
+            save_atomically(checkpoint_payload(model, cfg, identity, image_weights, optimizer, scheduler, run, per_step,
+                                               log.rows), out / name)
 
     sync_counter = CudaSyncCounter(cfg.count_cuda_syncs if device_type == "cuda" else 0)
-    bar = tqdm(total=stop_at, initial=step, desc="train", unit="step", disable=not (master and cfg.progress),
+    bar = tqdm(total=stop_at, initial=run.step, desc="train", unit="step", disable=not (master and cfg.progress),
                dynamic_ncols=True)
+    final_size = train_loader.dataset.image_aug.final_size
     last_save = last_plot = time.monotonic()
 
     # ---- the loop
     model.train()
-    while step < stop_at and epoch < cfg.epochs:
-        train_loader.set_epoch(epoch)
-        if micro_done:  # resuming mid-epoch: skip what was trained on, without loading it
-            train_loader.sampler.skip_first(micro_done * cfg.batch_size)
-        waited, samples, parts = 0.0, 0, {}
-        finite = torch.ones((), dtype=torch.bool, device=device)
-        reset_peak_memory(device)
-        t_last = t_step = time.perf_counter()
-        for micro, batch in enumerate(train_loader, start=micro_done):
-            waited += time.perf_counter() - t_last
-            seed_stochastic_layers(cfg.seed, rank, epoch, micro)
+    while run.step < stop_at and run.epoch < cfg.epochs:
+        train_loader.set_epoch(run.epoch)
+        if run.micro_done:  # resuming mid-epoch: skip what was trained on, without loading it
+            train_loader.sampler.skip_first(run.micro_done * cfg.batch_size)
+        totals = StepTotals(device)
+        t_last = totals.start
+        for micro, batch in enumerate(train_loader, start=run.micro_done):
+            totals.waited += time.perf_counter() - t_last
+            seed_stochastic_layers(cfg.seed, rank, run.epoch, micro)
             if micro % accumulation == 0:
                 buffers = snapshot_buffers(model)
-                if sync_counter.wanted(step, stop_at):
+                if sync_counter.wanted(run.step, stop_at):
                     sync_counter.start()
-            batch = to_device(batch, device, train_loader.dataset.image_aug.final_size)
+            batch = to_device(batch, device, final_size)
             boundary = (micro + 1) % accumulation == 0
-            sync = contextlib.nullcontext() if (boundary or not distributed) else net.no_sync()
-            with sync:
-                with torch.autocast(device_type, dtype=amp_dtype, enabled=amp_dtype is not None):
-                    outputs = net(batch)
-                losses = car1_loss(outputs, batch, model_cfg.loss)
-                (losses["total"] / accumulation).backward()  # always: a rank that skipped it would hang DDP
-            finite &= torch.isfinite(losses["total"].detach())
-            for name, value in losses.items():  # tensors: no host sync until the step's end
-                parts[name] = parts.get(name, 0.0) + value.detach().float() / accumulation
-            samples += len(batch["token"]) * world
-            if epoch == 0 and micro < accumulation and checkpoint is None:
+            losses = forward_backward(net, batch, model_cfg.loss, accumulation, no_sync=distributed and not boundary,
+                                      device_type=device_type, amp_dtype=amp_dtype)
+            totals.add(losses, len(batch["token"]) * world, accumulation)
+            if run.epoch == 0 and micro < accumulation and checkpoint is None:
                 first_step_tokens.extend(batch["token"])
-            micro_done = micro + 1
+            run.micro_done = micro + 1
             if boundary:
                 grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                epoch_ends = micro_done == micro_per_epoch
                 due = master and (time.monotonic() - last_save >= 60 * cfg.checkpoint_every)
                 # host syncs at the step's end only: every rank learns whether any rank saw a
                 # non-finite value (and whether rank 0 wants a checkpoint); rank 0 reads the values it logs
-                bad, save_now = agree_any([~(finite & torch.isfinite(grad_norm)), due], device, distributed)
-                if master:
-                    logged = {**parts, "grad_norm": grad_norm.detach().float()}
-                    values = dict(zip(logged, torch.stack(list(logged.values())).tolist()))
-                now = time.perf_counter()
-                syncs = sync_counter.stop()
-                if bad:  # no optimiser or scheduler update: the weights stay the last good ones
-                    optimizer.zero_grad(set_to_none=True)
-                    restore_buffers(model, buffers)
-                    skipped, bad_in_a_row = skipped + 1, bad_in_a_row + 1
-                    if master:
-                        log.write({"kind": "skipped", "step": step, "epoch": epoch, "micro": micro, **values,
-                                   "skipped_steps": skipped, "in_a_row": bad_in_a_row})
-                        tqdm.write(f"step {step + 1}: non-finite loss or gradient, step skipped ({bad_in_a_row} in a row, "
-                                   f"{skipped} in all)")
-                    if bad_in_a_row >= cfg.max_bad_steps:
-                        raise NonFiniteTrainingError(
-                            f"{bad_in_a_row} optimiser steps in a row had a non-finite loss or gradient (epoch {epoch}, "
-                            f"after step {step}); {out / 'last.pt'} holds the last good state. Check the data "
-                            "(car1 inspect --verify), lower --lr or use --amp off, then run the same command again")
+                bad, save_now = agree_any([~(totals.finite & torch.isfinite(grad_norm)), due], device, distributed)
+                values = totals.values(grad_norm) if master else None
+                now, syncs = time.perf_counter(), sync_counter.stop()
+                if bad:
+                    skip_step(optimizer, model, buffers, run, cfg.max_bad_steps, log, values, micro, out)
                 else:
-                    lr = scheduler.get_last_lr()[0]  # the rate this step uses
-                    optimizer.step()
-                    optimizer.zero_grad(set_to_none=True)
-                    scheduler.step()
-                    step, bad_in_a_row = step + 1, 0
+                    lr = take_step(optimizer, scheduler, run)
                     if master:
-                        row = {"kind": "train", "step": step, "epoch": epoch, "lr": lr, **values,
-                               "samples_per_s": samples / max(now - t_step, 1e-9),
-                               "data_wait_s": waited, "step_s": now - t_step}
-                        if device_type == "cuda":  # this step's peak (reset at each step's start)
-                            row["peak_memory_gib"] = torch.cuda.max_memory_allocated(device) / 2**30
-                        if syncs is not None:
-                            row["cuda_syncs"] = syncs
-                        log.write(row)
+                        log.write(train_row(run, lr, values, totals, now, device, syncs))
                         bar.set_postfix(loss=f"{values['total']:.3f}", lr=f"{lr:.2e}")
                         bar.update(1)
-                if save_now and not epoch_ends and step < stop_at:  # epoch ends and the final step save below
+                if save_now and run.micro_done != micro_per_epoch and run.step < stop_at:  # else saved below
                     save("last.pt")
                     last_save = time.monotonic()
-                waited, samples, parts, t_step = 0.0, 0, {}, now
-                reset_peak_memory(device)
-                finite = torch.ones((), dtype=torch.bool, device=device)
+                totals = StepTotals(device, start=now)
             t_last = time.perf_counter()
-            if micro_done == micro_per_epoch or (boundary and step >= stop_at):
+            if run.micro_done == micro_per_epoch or (boundary and run.step >= stop_at):
                 break
-        if micro_done == micro_per_epoch:
-            epoch, micro_done = epoch + 1, 0
+        if run.micro_done == micro_per_epoch:
+            run.epoch, run.micro_done = run.epoch + 1, 0
         # ---- validation and checkpoints at each epoch end (and at the final step)
-        results = validate(model, val_loader, device, amp_dtype, distributed)
-        if master:
-            log.write({"kind": "val", "step": step, "epoch": epoch, **results})
-            tqdm.write(f"epoch {epoch}: val vehicle IoU {results.get('vehicle', float('nan')):.2f}")
-        improved = results.get("vehicle", -1.0) > best_iou
-        if improved:
-            best_iou = results["vehicle"]
+        improved = record_validation(log, run, validate(model, val_loader, device, amp_dtype, distributed))
         save("last.pt")
         last_save = time.monotonic()
         if improved:
@@ -590,5 +662,5 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if distributed:
         barrier(device)
         dist.destroy_process_group()
-    return {"step": step, "epoch": epoch, "best_iou": best_iou, "out": str(out), "rank": rank,
-            "skipped_steps": skipped, "first_step_tokens": first_step_tokens}
+    return {"step": run.step, "epoch": run.epoch, "best_iou": run.best_iou, "out": str(out), "rank": rank,
+            "skipped_steps": run.skipped, "first_step_tokens": first_step_tokens}

@@ -18,6 +18,8 @@ import numpy as np
 import torch
 
 from car1_data.errors import Car1InputError
+from car1_model.network.car1 import CaR1
+from car1_model.network.config import config_from_dict, config_to_dict
 
 PLAIN_TYPES = (str, int, float, bool, type(None))  # exactly these: a subclass (an IntEnum) pickles as its class
 
@@ -64,3 +66,34 @@ def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if not isinstance(data, dict):
         raise Car1InputError(f"{path}: holds a {type(data).__name__}, not a car1 checkpoint (a dict)")
     return data
+
+
+def save_checkpoint(model: CaR1, path: str | Path, **extra: Any) -> None:
+    """Model weights plus the config that rebuilds them."""
+    torch.save(plain_checkpoint({"config": config_to_dict(model.cfg), "model": model.state_dict(), **extra}), str(path))
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[CaR1, dict[str, Any]]:
+    """Rebuild the model from a :func:`save_checkpoint` file (image weights come from the file,
+    so the backbone is built without downloading anything). Read as data only: a file holding
+    any other object is refused (Car1InputError) before it can run."""
+    data = read_checkpoint(path, map_location)
+    try:
+        cfg = config_from_dict(data["config"])
+    except (ValueError, TypeError) as error:
+        raise Car1InputError(f"{path}: its model config does not build with this car1 ({error})") from None
+    cfg = config_from_dict({**config_to_dict(cfg), "image": {**config_to_dict(cfg)["image"], "weights": "none"}})
+    model = CaR1(cfg)
+    load_model_state(model, data["model"], path)
+    return model, data
+
+
+def load_model_state(model: CaR1, state: dict[str, torch.Tensor], path: str | Path) -> None:
+    """``model.load_state_dict(state)``, or one line naming the checkpoint when its tensors do
+    not fit the network its config builds (e.g. a checkpoint edited by hand)."""
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as error:
+        first = str(error).strip().splitlines()
+        detail = first[1].strip() if len(first) > 1 else first[0]
+        raise Car1InputError(f"{path}: its weights do not fit the network its config describes ({detail})") from None

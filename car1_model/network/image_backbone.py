@@ -32,14 +32,14 @@ def create_backbone(cfg: ImageBackboneConfig) -> nn.Module:
     The file is a state dict of the plain timm model (as ``timm.create_model(name)`` has it,
     classifier included or not), a torch file or ``.safetensors`` (as the Hugging Face hub stores
     timm's weights); every backbone tensor must come from it. timm's pretrained weights are
-    resolved to such a file first by :func:`car1_model.image_weights.resolve_image_weights`.
-    Its convolutions are :class:`car1_model.layers.Conv2d` (the same parameters).
+    resolved to such a file first by :func:`car1_model.network.image_weights.resolve_image_weights`.
+    Its convolutions are :class:`car1_model.network.layers.Conv2d` (the same parameters).
     """
     weights = cfg.weights
     if weights in ("auto", "timm") or (isinstance(weights, str) and weights.startswith("timm:")):
         raise Car1InputError(
             f"create_backbone takes image weights 'none' or a local weight file, not {weights!r}: resolve timm's "
-            "pretrained weights first with car1_model.image_weights.resolve_image_weights (Hugging Face cache, "
+            "pretrained weights first with car1_model.network.image_weights.resolve_image_weights (Hugging Face cache, "
             "download when online, a clear message offline) and pass its path"
         )
     path = None

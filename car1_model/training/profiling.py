@@ -14,7 +14,7 @@ from typing import Any, Callable
 
 import torch
 
-from .car1 import CaR1
+from car1_model.network.car1 import CaR1
 
 
 def to_meta(batch: dict[str, Any]) -> dict[str, Any]:

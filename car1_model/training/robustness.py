@@ -14,7 +14,7 @@ from tqdm import tqdm
 from car1_data.files import save_figure_atomically
 from car1_data.training.corruptions import CAMERA_CORRUPTIONS, MODALITY_CORRUPTIONS, RADAR_CORRUPTIONS, Corruption
 
-from .car1 import CaR1
+from car1_model.network.car1 import CaR1
 from .metrics import ProtocolIoU
 
 

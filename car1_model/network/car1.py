@@ -16,7 +16,7 @@ Batch contract (what the loader of issue 5 produces; B samples, cameras in ``CAM
 ``radar_offsets``   (B,) int64 cumulative end index of each sample's points (Pointcept's
                     "offset"); a sample may have no points, the whole batch may have none.
 ``target_200``, ``valid_200`` (B, 1, 200, 200); ``target_256``, ``valid_256`` (B, 1, 256, 256):
-                    used by :func:`car1_model.losses.car1_loss`, not by the network.
+                    used by :func:`car1_model.training.losses.car1_loss`, not by the network.
 ``token``           list[str], not used by the network.
 ``modality_present`` optional (B, 2) bool [camera, radar] (``car1 train --modality-dropout``): a
                     fusion model runs each sample on the modalities it marks present, as
@@ -34,17 +34,14 @@ Output: a dict with
 """
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
 from car1_data.conventions import CAMERA_ORDER, GRID_256
-from car1_data.errors import Car1InputError
 
-from .checkpoint_data import plain_checkpoint, read_checkpoint
-from .config import CaR1Config, config_from_dict, config_to_dict, preset
+from .config import CaR1Config, preset
 from .deformable_attention import build_deformable
 from .fusion import build_fusion
 from .heads import LogitHead, SegmentationHead
@@ -167,34 +164,3 @@ def build_car1(name_or_config: str | CaR1Config = "full", **overrides: Any) -> C
 
 def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
-
-
-def save_checkpoint(model: CaR1, path: str | Path, **extra: Any) -> None:
-    """Model weights plus the config that rebuilds them."""
-    torch.save(plain_checkpoint({"config": config_to_dict(model.cfg), "model": model.state_dict(), **extra}), str(path))
-
-
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[CaR1, dict[str, Any]]:
-    """Rebuild the model from a :func:`save_checkpoint` file (image weights come from the file,
-    so the backbone is built without downloading anything). Read as data only: a file holding
-    any other object is refused (Car1InputError) before it can run."""
-    data = read_checkpoint(path, map_location)
-    try:
-        cfg = config_from_dict(data["config"])
-    except (ValueError, TypeError) as error:
-        raise Car1InputError(f"{path}: its model config does not build with this car1 ({error})") from None
-    cfg = config_from_dict({**config_to_dict(cfg), "image": {**config_to_dict(cfg)["image"], "weights": "none"}})
-    model = CaR1(cfg)
-    load_model_state(model, data["model"], path)
-    return model, data
-
-
-def load_model_state(model: CaR1, state: dict[str, torch.Tensor], path: str | Path) -> None:
-    """``model.load_state_dict(state)``, or one line naming the checkpoint when its tensors do
-    not fit the network its config builds (e.g. a checkpoint edited by hand)."""
-    try:
-        model.load_state_dict(state)
-    except RuntimeError as error:
-        first = str(error).strip().splitlines()
-        detail = first[1].strip() if len(first) > 1 else first[0]
-        raise Car1InputError(f"{path}: its weights do not fit the network its config describes ({detail})") from None

@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.nn.modules.batchnorm import _BatchNorm
 
-from .ptv3 import PointBatchNorm
+from car1_model.network.ptv3 import PointBatchNorm
 
 SYNC_BN_SCOPES = ("bev", "all", "none")
 # CaR1 submodules on the BEV side: the lifted camera BEV conv, the radar neck, fusion,

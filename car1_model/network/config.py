@@ -38,7 +38,7 @@ class ImageBackboneConfig:
     name: str = "efficientvit_l2"
     # The authors' (-3, -2, -1): the last three of the four feature levels, the same maps.
     out_indices: tuple[int, ...] = (1, 2, 3)
-    # timm pretrained tag that image weights "auto" resolve to (car1_model.image_weights);
+    # timm pretrained tag that image weights "auto" resolve to (car1_model.network.image_weights);
     # "" means auto gives random init. Full: CaR1's ImageNet start.
     pretrained: str = "efficientvit_l2.r384_in1k"
     # What the backbone is built with: "none" (random init) or a local weight file (a state dict

@@ -1,5 +1,5 @@
 """Camera features to BEV: :func:`build_view_transform` picks ``view.kind``, "lss"
-(car1_model/lss.py, the authors' network) or "projection", here: voxel centres projected into
+(car1_model/network/lss.py, the authors' network) or "projection", here: voxel centres projected into
 the images (SimpleBEV style, the paper's prose).
 
 The voxels are the 256 BEV grid's cells times ``z_bins`` height bins in ref. Each voxel centre

@@ -30,7 +30,8 @@ from car1_data.files import save_figure_atomically, write_text_atomically
 from car1_data.store.layout import decode_token, read_whole_array, readable_store_attrs, store_layouts
 from car1_data.training import radar_history
 
-from .car1 import CaR1, load_checkpoint
+from car1_model.network.car1 import CaR1
+from .checkpoints import load_checkpoint
 from .metrics import IoUCounter, ProtocolIoU, ThresholdIoU, VehicleIoU, condition_of
 from .robustness import run_suite, score_loader, write_robustness_gallery
 from .train import build_loader, check_store_grids, to_device, use_fast_cuda_kernels
@@ -126,7 +127,7 @@ def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = 
     car1 train --labels); every protocol is in ``iou_protocols`` whatever it is.
     ``skip_scene_start``: leave out the first N samples of every scene (the authors' loader: 2).
     ``corruptions`` (car1_data.training.corruptions names): also the robustness suite at
-    ``severities`` (car1_model.robustness), its gallery next to ``gallery``.
+    ``severities`` (car1_model.training.robustness), its gallery next to ``gallery``.
     ``radar_sweeps``: each radar's newest K sweeps only (K <= the store's sweeps)."""
     if timing and (timing_samples < 1 or timing_warmup < 0):
         raise Car1InputError(f"--timing-samples {timing_samples} / --timing-warmup {timing_warmup}: at least 1 / 0")
