@@ -167,6 +167,26 @@ def grid_by_name(name: str) -> BevGrid:
         raise ValueError(f"unknown BEV grid {name!r}; known grids: {', '.join(GRIDS)}") from None
 
 
+# --------------------------------------------------------------------------- map layers
+
+# The nuScenes map expansion's layers car1 reads, in this order (car1_data/nuscenes/map_expansion.py):
+# five polygon layers (drivable_area records hold several polygons, the others one each) and two
+# line layers.
+MAP_POLYGON_LAYERS: tuple[str, ...] = ("drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area")
+MAP_LINE_LAYERS: tuple[str, ...] = ("road_divider", "lane_divider")
+MAP_LAYERS: tuple[str, ...] = MAP_POLYGON_LAYERS + MAP_LINE_LAYERS
+# BEVFusion's six map classes (the benchmark of every BEV map table) and the layers each unites:
+# the map channels of the store and the dataset, in this order.
+MAP_CLASSES: tuple[str, ...] = ("drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area", "divider")
+MAP_CLASS_LAYERS: dict[str, tuple[str, ...]] = {
+    **{name: (name,) for name in MAP_POLYGON_LAYERS}, "divider": MAP_LINE_LAYERS}
+# How map geometry becomes cells (docs/conventions.md, "Map protocols"; car1_data/map_layers.py):
+# ``bevfusion`` is nuscenes-devkit's get_map_mask as BEVFusion and the CaR1 authors use it,
+# ``exact`` is cell centres inside polygons / within MAP_DIVIDER_HALF_WIDTH of a divider.
+MAP_PROTOCOLS: tuple[str, ...] = ("bevfusion", "exact")
+MAP_DIVIDER_HALF_WIDTH = 0.5  # metres on the ground: ``exact`` divider cells lie this close to a divider line
+
+
 # --------------------------------------------------------------------------- poses
 
 

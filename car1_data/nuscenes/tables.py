@@ -166,9 +166,10 @@ class TokenRows:
             self.sorted_hash = None
         self.order = order
 
-    def rows(self, queries: np.ndarray, where: str, allow_empty: bool = False) -> np.ndarray:
+    def rows(self, queries: np.ndarray, where: str, allow_empty: bool = False, strict: bool = True) -> np.ndarray:
         """Row of each query token (``bytes_column``); ``where`` names the referring file and
-        field for the error. Empty tokens give NO_ROW where allowed (prev / next at a chain's end)."""
+        field for the error. Empty tokens give NO_ROW where allowed (prev / next at a chain's end).
+        ``strict=False``: every token not found gives NO_ROW (the caller names the record)."""
         n = len(queries)
         if n == len(self.tokens) and self.sorted_hash is not None and np.array_equal(queries, self.tokens):
             return np.arange(n, dtype=np.int64)  # the table's own order (ego_pose_token of sample_data)
@@ -187,6 +188,8 @@ class TokenRows:
             else:
                 out[:] = rows
             out[self.tokens[np.maximum(out, 0)] != queries] = NO_ROW  # the whole token, not only its hash
+        if not strict:
+            return out
         bad = np.flatnonzero(out == NO_ROW)
         if len(bad) and allow_empty:
             bad = bad[queries[bad] != b""]

@@ -1,0 +1,509 @@
+"""A sample's map: the map expansion's geometry near it (:func:`local_map`, plain arrays that the
+store keeps) and its rasterisation into car1's BEV cells under the two map protocols of
+docs/conventions.md ("Map protocols"), for the sample as stored or augmented (:class:`MapView`).
+
+- ``bevfusion`` (:func:`rasterise_bevfusion`): nuscenes-devkit 1.2.0's
+  ``NuScenesMapExplorer.get_map_mask`` (map_api.py) as BEVFusion's ``LoadBEVSegmentation`` and
+  the CaR1 authors' copy of it call it: patch centre (x, y), patch angle = the view's yaw in
+  degrees, patch = the grid's extent (divided by the view's scale), canvas = the grid's cells;
+  transposed to car1's ``[i, j]``; divider = road_divider ∪ lane_divider. The same shapely
+  operations in the same order on the same geometry (clipped to a square first, which changes
+  no cell): clip to the rotated patch, rotate by −angle about the centre, move to the origin,
+  clip to the axis-aligned patch, shift by half the patch, scale to the canvas; polygons:
+  vertices rounded half to even to int32, per record piece one ``cv2.fillPoly(1)`` with all its
+  exteriors then one ``cv2.fillPoly(0)`` with its holes, in map order; lines: coordinates
+  truncated to int32, ``cv2.polylines(closed=False, color=1, thickness=2)``, every piece of a
+  line the patch cuts in several drawn (the devkit under Shapely 2 raises there instead:
+  ``TypeError: 'MultiLineString' object is not iterable`` in ``mask_for_lines``).
+- ``exact`` (:func:`rasterise_exact`): a polygon class holds the cells whose centre lies inside
+  one of the class's polygons and outside that polygon's holes (the records ``bevfusion`` draws);
+  divider holds the cells whose centre lies within MAP_DIVIDER_HALF_WIDTH (0.5 m on the ground:
+  the map's metres, so a BEV scale s widens the band to 0.5 s in the augmented frame) of a
+  divider line. Plain numpy (a scan-line winding count, a segment distance), so shapely is its
+  independent reference in the tests.
+
+Both give (6, n, n) uint8 in MAP_CLASSES order, indexed ``[class, i, j]`` as ``target_*``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import shapely
+
+from car1_data.conventions import MAP_CLASS_LAYERS, MAP_CLASSES, MAP_DIVIDER_HALF_WIDTH, MAP_LAYERS, MAP_LINE_LAYERS, BevGrid
+from car1_data.errors import Car1InputError
+from car1_data.nuscenes.map_expansion import MapExpansion, gather_rings, polygons_from_rings
+
+# columns of LocalMap.rings
+RING_COLUMNS: tuple[str, ...] = ("layer", "piece", "part", "kind", "first", "count")
+RING_EXTERIOR, RING_HOLE, RING_LINE = 0, 1, 2  # values of the ``kind`` column
+_LINE_LAYER_IDS = tuple(MAP_LAYERS.index(name) for name in MAP_LINE_LAYERS)
+_CLASS_LAYER_IDS = tuple(tuple(MAP_LAYERS.index(layer) for layer in MAP_CLASS_LAYERS[c]) for c in MAP_CLASSES)
+_POLYGON, _LINESTRING = 3, 1  # shapely type ids
+
+
+# --------------------------------------------------------------------------- local geometry
+
+
+@dataclass(frozen=True)
+class LocalMap:
+    """The map expansion's geometry clipped to the square of half-size ``half_size`` about
+    (x, y) (global frame, metres; ``half_size`` inf: not clipped).
+
+    ``vertices`` (V, 2) float64: x, y in the global frame, metres.
+    ``rings`` (R, 6) int32, columns RING_COLUMNS:
+      ``layer``: index into MAP_LAYERS;
+      ``piece``: the record piece (item of the MapExpansion) the ring comes from; rings are in
+      map order (by piece), which is the devkit's drawing order within a layer;
+      ``part``: the polygon or line part of the clipped piece (a clip may cut a piece into
+      several), numbered 0, 1, ... over the LocalMap; a hole's part is its exterior's;
+      ``kind``: RING_EXTERIOR, RING_HOLE (after its exterior) or RING_LINE;
+      ``first``, ``count``: its vertices ``vertices[first:first + count]``; polygon rings are
+      closed (the first vertex repeated last), lines are not.
+    """
+
+    x: float
+    y: float
+    half_size: float
+    vertices: np.ndarray
+    rings: np.ndarray
+
+    @property
+    def num_vertices(self) -> int:
+        return len(self.vertices)
+
+    @property
+    def num_rings(self) -> int:
+        return len(self.rings)
+
+
+def reach_half_size(extent: float, min_scale: float = 1.0, max_shift: float = 0.0) -> float:
+    """Half-size of the square about the ego that holds every view a BEV augmentation can reach
+    on a grid of ``extent`` metres: a patch of extent / scale rotated by any angle (its corner at
+    √2 times its half-size), its centre moved by up to ``max_shift`` / scale metres (the
+    augmentation's translation), plus the divider band (``exact``) and 0.5 m to spare."""
+    return (extent / 2.0 * math.sqrt(2.0) + max_shift) / min_scale + MAP_DIVIDER_HALF_WIDTH + 0.5
+
+
+def local_map(expansion: MapExpansion, x: float, y: float, half_size: float | None) -> LocalMap:
+    """The records whose geometry meets the axis-aligned square of half-size ``half_size``
+    metres about global (x, y), clipped to it (shapely ``intersection``, as the devkit clips);
+    ``half_size`` None: every record, unclipped. Polygons of layers other than drivable_area that
+    shapely finds invalid are left out, as the devkit leaves them out. What the clip leaves of
+    lower dimension (a point where a line touches the square) is dropped."""
+    if half_size is None or not math.isfinite(half_size):
+        items = np.arange(expansion.num_items, dtype=np.int64)
+        square = None
+        half_size = math.inf
+    else:
+        items = expansion.items_near(x - half_size, y - half_size, x + half_size, y + half_size)
+        square = shapely.box(x - half_size, y - half_size, x + half_size, y + half_size)
+    items = items[expansion.item_valid[items]]
+    is_line = np.isin(expansion.item_layer[items], _LINE_LAYER_IDS)
+    pieces = np.empty(len(items), dtype=object)
+    for wanted, build in ((~is_line, _item_polygons), (is_line, _item_lines)):
+        if wanted.any():
+            pieces[wanted] = build(expansion, items[wanted])
+    if square is not None and len(items):
+        try:
+            pieces = shapely.intersection(pieces, square)
+        except shapely.errors.GEOSException as err:
+            bad = _first_failing(pieces, square)
+            raise Car1InputError(
+                f"{expansion.path}: {MAP_LAYERS[expansion.item_layer[items[bad]]]} record "
+                f"{expansion.item_token[items[bad]].decode()} cannot be clipped ({err}); the record's polygon is broken: "
+                "re-download the map expansion v1.3") from None
+    vertices, rings = _ring_table(pieces, expansion.item_layer[items], items)
+    return LocalMap(float(x), float(y), float(half_size), vertices, rings)
+
+
+def _item_polygons(expansion: MapExpansion, items: np.ndarray) -> np.ndarray:
+    rings = np.concatenate([np.arange(expansion.item_rings[k], expansion.item_rings[k + 1]) for k in items])
+    owner = np.repeat(np.arange(len(items)), np.diff(expansion.item_rings)[items])
+    return polygons_from_rings(expansion.vertices, expansion.ring_vertices, rings, owner)
+
+
+def _item_lines(expansion: MapExpansion, items: np.ndarray) -> np.ndarray:
+    idx, owner = gather_rings(expansion.ring_vertices, expansion.item_rings[items])  # a line item has one ring
+    return shapely.linestrings(expansion.vertices[idx], indices=owner)
+
+
+def _first_failing(pieces: np.ndarray, square) -> int:
+    for k, piece in enumerate(pieces):
+        try:
+            shapely.intersection(piece, square)
+        except shapely.errors.GEOSException:
+            return k
+    return 0
+
+
+def _ring_table(pieces: np.ndarray, layers: np.ndarray, piece_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, rings) of the polygon parts of polygon pieces and the line parts of line pieces."""
+    parts, owner = shapely.get_parts(pieces, return_index=True)
+    types = shapely.get_type_id(parts)
+    line_piece = np.isin(layers[owner], _LINE_LAYER_IDS)
+    keep = np.where(line_piece, types == _LINESTRING, types == _POLYGON) & ~shapely.is_empty(parts)
+    parts, owner, line_piece = parts[keep], owner[keep], line_piece[keep]
+    part_no = np.arange(len(parts))
+    # polygon parts: their rings (exterior first); line parts: themselves
+    polygon_rings, ring_part = shapely.get_rings(parts[~line_piece], return_index=True)
+    ring_part = part_no[~line_piece][ring_part]
+    is_exterior = np.ones(len(ring_part), dtype=bool)
+    is_exterior[1:] = ring_part[1:] != ring_part[:-1]
+    all_rings = np.concatenate([polygon_rings, parts[line_piece]])
+    ring_part = np.concatenate([ring_part, part_no[line_piece]])
+    kind = np.concatenate([np.where(is_exterior, RING_EXTERIOR, RING_HOLE), np.full(int(line_piece.sum()), RING_LINE)])
+    order = np.argsort(ring_part, kind="stable")  # back into map order (polygon pieces precede line pieces anyway)
+    all_rings, ring_part, kind = all_rings[order], ring_part[order], kind[order]
+    vertices, ring_of_vertex = shapely.get_coordinates(all_rings, return_index=True)
+    count = np.bincount(ring_of_vertex, minlength=len(all_rings))
+    first = np.cumsum(count) - count
+    piece = owner[ring_part]
+    rings = np.stack([layers[piece], piece_ids[piece], ring_part, kind, first, count], axis=1).astype(np.int32)
+    return np.ascontiguousarray(vertices, dtype=np.float64), rings.reshape(-1, len(RING_COLUMNS))
+
+
+def local_map_counts(local: LocalMap) -> dict[str, int]:
+    """The sizes of :func:`local_map_to_arrays`'s variable-length arrays (for store capacities)."""
+    return {"vertices": local.num_vertices, "rings": local.num_rings}
+
+
+def local_map_to_arrays(local: LocalMap) -> dict[str, np.ndarray]:
+    """The LocalMap as three arrays: ``map_square`` (3,) float64 = x, y, half_size (metres,
+    global; half_size inf: unclipped), ``map_vertices`` (V, 2) float64 (global, metres) and
+    ``map_rings`` (R, 6) int32 (columns RING_COLUMNS; ``first`` indexes map_vertices)."""
+    return {
+        "map_square": np.array([local.x, local.y, local.half_size], dtype=np.float64),
+        "map_vertices": np.ascontiguousarray(local.vertices, dtype=np.float64).reshape(-1, 2),
+        "map_rings": np.ascontiguousarray(local.rings, dtype=np.int32).reshape(-1, len(RING_COLUMNS)),
+    }
+
+
+def local_map_from_arrays(arrays: dict[str, np.ndarray]) -> LocalMap:
+    """The LocalMap that :func:`local_map_to_arrays` gave these arrays (read back from a store:
+    a ring pointing past the vertices is refused)."""
+    square = np.asarray(arrays["map_square"], dtype=np.float64).reshape(3)
+    vertices = np.asarray(arrays["map_vertices"], dtype=np.float64).reshape(-1, 2)
+    rings = np.asarray(arrays["map_rings"], dtype=np.int32).reshape(-1, len(RING_COLUMNS))
+    if len(rings) and (rings[:, 4].min() < 0 or (rings[:, 4].astype(np.int64) + rings[:, 5]).max() > len(vertices)):
+        raise ValueError("map_rings points past map_vertices: the arrays are not one LocalMap")
+    return LocalMap(float(square[0]), float(square[1]), float(square[2]), vertices, rings)
+
+
+# --------------------------------------------------------------------------- views
+
+
+@dataclass(frozen=True)
+class MapView:
+    """Where a BEV grid lies on the map: its centre (x, y) in the global frame (metres), the yaw
+    (radians, counter-clockwise from global x) of its x axis (cell index i), its BEV scale (the
+    grid covers extent / scale metres of ground: a scale above 1 zooms in) and mirror flips of
+    i (``flip_x``) and j (``flip_y``), applied to the unflipped raster (exact on car1's grids,
+    which are centred on the view)."""
+
+    x: float
+    y: float
+    yaw: float
+    scale: float = 1.0
+    flip_x: bool = False
+    flip_y: bool = False
+
+    @property
+    def angle_degrees(self) -> float:
+        """The devkit's patch angle, computed as BEVFusion computes it (yaw / π · 180)."""
+        return self.yaw / np.pi * 180
+
+    def patch_size(self, grid: BevGrid) -> float:
+        """The devkit's patch height and width for ``grid``: metres of ground the grid covers."""
+        return grid.extent / self.scale
+
+
+def _rotation2(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s], [s, c]])
+
+
+def map_view(ego_to_global: np.ndarray, bev_transform: np.ndarray | None = None,
+             flips: tuple[bool, bool] | None = None) -> MapView:
+    """The view of a sample whose ref frame is ``ego_to_global`` (4x4) after the BEV augmentation
+    ``bev_transform`` M (4x4, car1_data.training.augment.bev_transform: translation · rotation ·
+    isotropic scale · flips; None: the identity): the grid's cell at augmented q shows the map at
+    global ``ego_to_global · M⁻¹ · q``. The ego's yaw is its x axis' heading (pitch and roll
+    ignored, as BEVFusion and the devkit do). ``flips`` (flip_x, flip_y): the flips M was built
+    with; None: none where M keeps orientation, flip_x where it mirrors (a y flip is an x flip and
+    a half turn, and the devkit's rounding is not symmetric under a half turn, so pass the flips
+    that were drawn where they matter)."""
+    T = np.asarray(ego_to_global, dtype=np.float64)
+    ego_yaw = math.atan2(T[1, 0], T[0, 0])
+    centre = T[:2, 3]
+    if bev_transform is None:
+        return MapView(float(centre[0]), float(centre[1]), ego_yaw)
+    M = np.asarray(bev_transform, dtype=np.float64)
+    linear, shift = M[:2, :2], M[:2, 3]
+    det = float(np.linalg.det(linear))
+    if flips is None:
+        flips = (det < 0, False)
+    flip = np.diag([-1.0 if flips[0] else 1.0, -1.0 if flips[1] else 1.0])
+    rotation_scale = linear @ flip  # M = T · R(φ) · s · F: this is R(φ) · s
+    scale = math.sqrt(abs(det))
+    if scale == 0 or not np.allclose(rotation_scale / scale, _rotation2(math.atan2(rotation_scale[1, 0], rotation_scale[0, 0])), atol=1e-9):
+        raise ValueError(f"bev transform {M[:2].tolist()}: its xy part is not a rotation, isotropic scale and the flips {flips}")
+    phi = math.atan2(rotation_scale[1, 0], rotation_scale[0, 0])
+    G = _rotation2(ego_yaw) @ flip @ _rotation2(-phi) @ flip  # local (unflipped view axes) -> global directions
+    view_centre = centre - G @ (flip @ shift) / scale
+    return MapView(float(view_centre[0]), float(view_centre[1]), math.atan2(G[1, 0], G[0, 0]), scale,
+                   bool(flips[0]), bool(flips[1]))
+
+
+def _check_grid(grid: BevGrid) -> None:
+    half = grid.extent / 2.0
+    if abs(grid.x0 + half) > 1e-9 or abs(grid.y0 + half) > 1e-9:
+        raise ValueError(f"grid {grid.name}: map rasterisation needs a grid centred on the view (x0 = y0 = -extent / 2)")
+
+
+def _flipped(masks: np.ndarray, view: MapView) -> np.ndarray:
+    if view.flip_x:
+        masks = masks[:, ::-1, :]
+    if view.flip_y:
+        masks = masks[:, :, ::-1]
+    return np.ascontiguousarray(masks)
+
+
+# --------------------------------------------------------------------------- bevfusion
+
+
+def _affine(geoms: np.ndarray, a: float, b: float, d: float, e: float, xoff: float, yoff: float) -> np.ndarray:
+    """x' = a x + b y + xoff, y' = d x + e y + yoff on every coordinate, in the order of
+    operations of shapely.affinity.affine_transform (so the same doubles come out)."""
+    def apply(coords: np.ndarray) -> np.ndarray:
+        x, y = coords.T
+        return np.stack([a * x + b * y + xoff, d * x + e * y + yoff]).T
+    return shapely.transform(geoms, apply)
+
+
+def _rotate_about(geoms: np.ndarray, angle_degrees: float, x0: float, y0: float) -> np.ndarray:
+    """shapely.affinity.rotate(geoms, angle_degrees, origin=(x0, y0)), its matrix built as it builds it."""
+    angle = angle_degrees * math.pi / 180.0
+    c, s = math.cos(angle), math.sin(angle)
+    c = 0.0 if abs(c) < 2.5e-16 else c
+    s = 0.0 if abs(s) < 2.5e-16 else s
+    return _affine(geoms, c, -s, s, c, x0 - x0 * c + y0 * s, y0 - x0 * s - y0 * c)
+
+
+def _pieces(local: LocalMap, polygon: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(geometries, layer, piece id) of the LocalMap's polygon or line pieces, one
+    MultiPolygon / MultiLineString per piece, in map order."""
+    rings = local.rings
+    sel = rings[:, 3] != RING_LINE if polygon else rings[:, 3] == RING_LINE
+    rings = rings[sel]
+    if not len(rings):
+        return np.empty(0, dtype=object), np.zeros(0, np.int32), np.zeros(0, np.int32)
+    idx, ring_of_vertex = _ring_vertex_index(rings)
+    piece_start = np.flatnonzero(np.append(True, rings[1:, 1] != rings[:-1, 1]))
+    piece_of_ring = np.cumsum(np.append(True, rings[1:, 1] != rings[:-1, 1])) - 1
+    if polygon:
+        part_of_ring = np.cumsum(np.append(True, rings[1:, 2] != rings[:-1, 2])) - 1
+        linear = shapely.linearrings(local.vertices[idx], indices=ring_of_vertex)
+        parts = shapely.polygons(linear, indices=part_of_ring)
+        part_first_ring = np.flatnonzero(np.append(True, rings[1:, 2] != rings[:-1, 2]))
+        geoms = shapely.multipolygons(parts, indices=piece_of_ring[part_first_ring])
+    else:
+        parts = shapely.linestrings(local.vertices[idx], indices=ring_of_vertex)
+        geoms = shapely.multilinestrings(parts, indices=piece_of_ring)
+    return geoms, rings[piece_start, 0], rings[piece_start, 1]
+
+
+def _ring_vertex_index(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    first, count = rings[:, 4].astype(np.int64), rings[:, 5].astype(np.int64)
+    idx = np.repeat(first - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
+    return idx, np.repeat(np.arange(len(rings)), count)
+
+
+def _to_canvas(geoms: np.ndarray, view: MapView, patch: float, canvas: int) -> tuple[np.ndarray, np.ndarray]:
+    """The devkit's chain from global geometry to canvas pixels; returns (geometries, which of
+    the inputs they are), the empty ones dropped where the devkit drops them."""
+    x, y, angle = view.x, view.y, view.angle_degrees
+    h = w = patch
+    rotated_patch = _rotate_about(np.array([shapely.box(x - w / 2.0, y - h / 2.0, x + w / 2.0, y + h / 2.0)]), angle, x, y)[0]
+    clipped = shapely.intersection(geoms, rotated_patch)
+    kept = np.flatnonzero(~shapely.is_empty(clipped))
+    local = _affine(_rotate_about(clipped[kept], -angle, x, y), 1.0, 0.0, 0.0, 1.0, -x, -y)
+    local = shapely.intersection(local, shapely.box(-w / 2.0, -h / 2.0, w / 2.0, h / 2.0))
+    again = ~shapely.is_empty(local)
+    local, kept = local[again], kept[again]
+    shifted = _affine(local, 1.0, 0.0, 0.0, 1.0, -0.0 + w / 2.0, -0.0 + h / 2.0)
+    return _affine(shifted, canvas / w, 0.0, 0.0, canvas / h, 0.0, 0.0), kept
+
+
+def rasterise_bevfusion(local: LocalMap, view: MapView, grid: BevGrid) -> np.ndarray:
+    """(6, n, n) uint8 in MAP_CLASSES order, ``[class, i, j]``: the devkit's get_map_mask at
+    ``view`` on ``grid`` (module docstring), transposed to car1's cells, then flipped as the view says."""
+    _check_grid(grid)
+    n = grid.size
+    patch = view.patch_size(grid)
+    canvas = np.zeros((len(MAP_CLASSES), n, n), dtype=np.uint8)  # the devkit's [class, row = local y, col = local x]
+    layer_class = {layer: c for c, layers in enumerate(_CLASS_LAYER_IDS) for layer in layers}
+
+    geoms, layers, _ = _pieces(local, polygon=True)
+    if len(geoms):
+        pixels, kept = _to_canvas(geoms, view, patch, n)
+        parts, part_piece = shapely.get_parts(pixels, return_index=True)
+        polygonal = (shapely.get_type_id(parts) == _POLYGON) & ~shapely.is_empty(parts)
+        parts, part_piece = parts[polygonal], part_piece[polygonal]
+        rings, ring_part = shapely.get_rings(parts, return_index=True)
+        coords, ring_of_coord = shapely.get_coordinates(rings, return_index=True)
+        points = np.round(coords).astype(np.int32)
+        ring_arrays = np.split(points, np.cumsum(np.bincount(ring_of_coord, minlength=len(rings)))[:-1])
+        is_exterior = np.append(True, ring_part[1:] != ring_part[:-1])
+        ring_piece = part_piece[ring_part]
+        bounds = np.flatnonzero(np.append(True, ring_piece[1:] != ring_piece[:-1]))
+        for lo, hi in zip(bounds, np.append(bounds[1:], len(rings))):
+            mask = canvas[layer_class[int(layers[kept[ring_piece[lo]]])]]
+            cv2.fillPoly(mask, [ring_arrays[r] for r in range(lo, hi) if is_exterior[r]], 1)
+            holes = [ring_arrays[r] for r in range(lo, hi) if not is_exterior[r]]
+            if holes:
+                cv2.fillPoly(mask, holes, 0)
+
+    geoms, layers, _ = _pieces(local, polygon=False)
+    if len(geoms):
+        pixels, _kept = _to_canvas(geoms, view, patch, n)
+        parts = shapely.get_parts(pixels)
+        parts = parts[(shapely.get_type_id(parts) == _LINESTRING) & ~shapely.is_empty(parts)]
+        coords, line_of_coord = shapely.get_coordinates(parts, return_index=True)
+        points = coords.astype(np.int32)  # truncation toward zero, as np.asarray(coords, np.int32)
+        lines = np.split(points, np.cumsum(np.bincount(line_of_coord, minlength=len(parts)))[:-1])
+        divider = MAP_CLASSES.index("divider")
+        if lines:
+            cv2.polylines(canvas[divider], lines, False, 1, 2)
+    return _flipped(canvas.transpose(0, 2, 1), view)
+
+
+# --------------------------------------------------------------------------- exact
+
+
+def _index_space(local: LocalMap, view: MapView, grid: BevGrid) -> np.ndarray:
+    """The LocalMap's vertices in the view's continuous cell index (a, b) (unflipped): cell
+    (i, j)'s centre is (i, j)."""
+    d = local.vertices - np.array([view.x, view.y])
+    c, s = math.cos(view.yaw), math.sin(view.yaw)
+    u = d[:, 0] * c + d[:, 1] * s  # metres along the view's x axis
+    v = -d[:, 0] * s + d[:, 1] * c
+    k = view.scale / grid.resolution
+    offset = grid.size / 2.0 - 0.5
+    return np.stack([u * k + offset, v * k + offset], axis=1)
+
+
+def _ring_edges(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(start vertex, ring) of every edge between consecutive vertices of the rings."""
+    idx, ring = _ring_vertex_index(rings)
+    same = ring[:-1] == ring[1:]
+    return idx[:-1][same], ring[:-1][same]
+
+
+def _polygon_cells(points: np.ndarray, rings: np.ndarray, n: int) -> np.ndarray:
+    """(n, n) bool: cell centres (i, j) inside the union of the polygons (exterior minus its
+    holes). A winding count along each row i: each edge crossing row i adds ±1 to the cells right
+    of the crossing (its direction times the ring's orientation, negative for a hole)."""
+    if not len(rings):
+        return np.zeros((n, n), dtype=bool)
+    start, ring = _ring_edges(rings)
+    a1, b1 = points[start, 0], points[start, 1]
+    a2, b2 = points[start + 1, 0], points[start + 1, 1]
+    area = np.bincount(ring, weights=a1 * b2 - a2 * b1, minlength=len(rings))  # twice the signed area
+    sign = np.sign(area) * np.where(rings[:, 3] == RING_HOLE, -1.0, 1.0)
+    weight = np.sign(a2 - a1) * sign[ring]
+    row_lo = np.clip(np.ceil(np.minimum(a1, a2)), 0, n).astype(np.int64)  # rows k with min <= k < max
+    row_hi = np.clip(np.ceil(np.maximum(a1, a2)), 0, n).astype(np.int64)
+    rows_per_edge = np.maximum(row_hi - row_lo, 0) * (weight != 0)
+    edge = np.repeat(np.arange(len(a1)), rows_per_edge)
+    row = row_lo[edge] + np.arange(len(edge)) - np.repeat(np.cumsum(rows_per_edge) - rows_per_edge, rows_per_edge)
+    b = b1[edge] + (row - a1[edge]) * (b2[edge] - b1[edge]) / (a2[edge] - a1[edge])
+    first_cell = np.clip(np.floor(b) + 1, 0, n).astype(np.int64)  # cells j > b
+    winding = np.bincount(row * (n + 1) + first_cell, weights=weight[edge], minlength=n * (n + 1)).reshape(n, n + 1)
+    return np.cumsum(winding[:, :n], axis=1) > 0.5
+
+
+def _near_line_cells(points: np.ndarray, rings: np.ndarray, n: int, radius: float) -> np.ndarray:
+    """(n, n) bool: cell centres (i, j) within ``radius`` (index units) of a line segment. Each
+    segment's candidates are, row by row, the cells within ``radius`` of the segment's span over
+    that row's slab |a - i| <= radius; then the exact point-segment distance."""
+    out = np.zeros((n, n), dtype=bool)
+    if not len(rings):
+        return out
+    start, _ = _ring_edges(rings)
+    a1, b1 = points[start, 0], points[start, 1]
+    da, db = points[start + 1, 0] - a1, points[start + 1, 1] - b1
+    pad = radius + 1e-9
+    row_lo = np.clip(np.ceil(np.minimum(a1, a1 + da) - pad), 0, n).astype(np.int64)
+    row_hi = np.clip(np.floor(np.maximum(a1, a1 + da) + pad) + 1, 0, n).astype(np.int64)
+    count = np.maximum(row_hi - row_lo, 0)
+    seg = np.repeat(np.arange(len(a1)), count)
+    row = row_lo[seg] + np.arange(len(seg)) - np.repeat(np.cumsum(count) - count, count)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_a = (row - pad - a1[seg]) / da[seg]
+        t_b = (row + pad - a1[seg]) / da[seg]
+    flat = da[seg] == 0
+    t0 = np.where(flat, 0.0, np.clip(np.minimum(t_a, t_b), 0.0, 1.0))
+    t1 = np.where(flat, 1.0, np.clip(np.maximum(t_a, t_b), 0.0, 1.0))
+    span0, span1 = b1[seg] + t0 * db[seg], b1[seg] + t1 * db[seg]
+    col_lo = np.clip(np.ceil(np.minimum(span0, span1) - pad), 0, n).astype(np.int64)
+    col_hi = np.clip(np.floor(np.maximum(span0, span1) + pad) + 1, 0, n).astype(np.int64)
+    cols = np.maximum(col_hi - col_lo, 0)
+    pair = np.repeat(np.arange(len(seg)), cols)
+    col = col_lo[pair] + np.arange(len(pair)) - np.repeat(np.cumsum(cols) - cols, cols)
+    s, i = seg[pair], row[pair].astype(np.float64)
+    length2 = da[s] ** 2 + db[s] ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(length2 > 0, np.clip(((i - a1[s]) * da[s] + (col - b1[s]) * db[s]) / length2, 0.0, 1.0), 0.0)
+    distance2 = (i - a1[s] - t * da[s]) ** 2 + (col - b1[s] - t * db[s]) ** 2
+    near = distance2 <= radius * radius
+    out[row[pair][near], col[near]] = True
+    return out
+
+
+def rasterise_exact(local: LocalMap, view: MapView, grid: BevGrid) -> np.ndarray:
+    """(6, n, n) uint8 in MAP_CLASSES order, ``[class, i, j]``: polygon classes = cells whose
+    centre lies inside a polygon of the class (not in its holes), divider = cells whose centre
+    lies within MAP_DIVIDER_HALF_WIDTH metres on the ground of a road or lane divider; then
+    flipped as the view says. A centre exactly on a polygon edge (measure zero under real poses)
+    may count either way."""
+    _check_grid(grid)
+    n = grid.size
+    points = _index_space(local, view, grid)
+    out = np.zeros((len(MAP_CLASSES), n, n), dtype=np.uint8)
+    for c, layer_ids in enumerate(_CLASS_LAYER_IDS):
+        rings = local.rings[np.isin(local.rings[:, 0], layer_ids)]
+        if c == MAP_CLASSES.index("divider"):
+            radius = MAP_DIVIDER_HALF_WIDTH * view.scale / grid.resolution
+            out[c] = _near_line_cells(points, rings[rings[:, 3] == RING_LINE], n, radius)
+        else:
+            out[c] = _polygon_cells(points, rings[rings[:, 3] != RING_LINE], n)
+    return _flipped(out, view)
+
+
+MAP_RASTERISERS = {"bevfusion": rasterise_bevfusion, "exact": rasterise_exact}
+
+
+def rasterise_map(local: LocalMap, view: MapView, grid: BevGrid, protocol: str) -> np.ndarray:
+    """The LocalMap on ``grid`` at ``view`` under ``protocol`` (MAP_PROTOCOLS)."""
+    try:
+        rasterise = MAP_RASTERISERS[protocol]
+    except KeyError:
+        raise Car1InputError(f"map protocol {protocol!r}: known protocols are {', '.join(MAP_RASTERISERS)}") from None
+    return rasterise(local, view, grid)
+
+
+def view_cell_centres(view: MapView, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:
+    """Global (x, y) of every cell centre of ``grid`` at ``view``, each (n, n) indexed [i, j]
+    (after the view's flips): where ``exact`` looks."""
+    X, Y = grid.cell_centers()
+    u, v = X / view.scale, Y / view.scale
+    if view.flip_x:
+        u = -u
+    if view.flip_y:
+        v = -v
+    c, s = math.cos(view.yaw), math.sin(view.yaw)
+    return view.x + c * u - s * v, view.y + s * u + c * v
