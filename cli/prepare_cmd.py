@@ -35,6 +35,7 @@ def prepare_command(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing store (complete, partial or with other options)."),
     part: Optional[str] = typer.Option(None, "--part", help="I/N: prepare only the shards k with k % N == I (parts numbered from 0), e.g. one per Slurm array task on a shared filesystem; then --finalize."),
     lookup_threads: int = typer.Option(PrepareOptions.lookup_threads, "--lookup-threads", help="File lookups in flight when checking the dataroot files of the shards to write before any work (a shared filesystem's metadata server answers many at once)."),
+    map_layers: str = typer.Option(PrepareOptions.map, "--map", help="The map layers (BEVFusion's six classes, rasterised under the bevfusion and exact protocols, and each sample's map geometry): auto (stored when every location the split uses has <dataroot>/maps/expansion/<location>.json; prepare says which it found), on (a missing or broken file stops prepare), off."),
     finalize: bool = typer.Option(False, "--finalize", help="After every --part has finished: check that every shard of every array is present and whole, and mark the store complete (no devkit, no preparing)."),
 ) -> None:
     """Accumulate radar sweeps, rasterise BEV labels, store images and calibration into OUT/<split>.zarr.
@@ -50,7 +51,7 @@ def prepare_command(
         image_format=image_format, image_scale=image_scale, jpeg_quality=jpeg_quality, samples_per_shard=samples_per_shard,
         workers=workers if workers is not None else usable_cpus(), on_error=on_error, missing_sweeps=missing_sweeps,
         limit=limit, overwrite=overwrite, part=parse_part(part) if part else None, finalize=finalize,
-        lookup_threads=lookup_threads,
+        lookup_threads=lookup_threads, map=map_layers,
         vehicle_categories=tuple(c.strip() for c in vehicle_categories.split(",") if c.strip()) if vehicle_categories else None,
     )
     try:

@@ -50,6 +50,8 @@ from car1_data.conventions import (
     GRID_256,
     IMAGE_HEIGHT,
     IMAGE_WIDTH,
+    MAP_CLASSES,
+    MAP_PROTOCOLS,
     RADAR_ORDER,
     RADAR_POINT_COLUMNS,
 )
@@ -94,8 +96,53 @@ class ArraySpec:
         return attrs
 
 
-def store_arrays(radar_capacity: int, box_capacity: int, jpeg_capacity: int) -> tuple[ArraySpec, ...]:
-    """Every array of a store, per-sample shape first-axis-less."""
+@dataclass(frozen=True)
+class MapCapacity:
+    """Rows of a store's variable-length map geometry per sample (attrs car1.map): a rule, not
+    the split's largest sample, so that every --part agrees on it without preparing the others."""
+
+    vertices: int = 32768
+    rings: int = 8192
+
+
+MAP_RING_COLUMNS: tuple[tuple[str, str], ...] = (  # car1_data.map_layers.RING_COLUMNS, with units
+    ("layer", "1"), ("piece", "1"), ("part", "1"), ("kind", "1"), ("first", "1"), ("count", "1"))
+
+
+def map_arrays(capacity: MapCapacity) -> list[ArraySpec]:
+    """The map layers of a store prepared with them (``car1 prepare --map``): rasters under each
+    map protocol on each grid, and the sample's map geometry that the loader re-rasterises for
+    an augmented sample (docs/cache-format.md, "Map layers")."""
+    one = DIMENSIONLESS
+    specs = [
+        ArraySpec("map/square", (3,), "float64", ("sample", "square"), "m",
+                  "the square the geometry is clipped to: centre x, y and half-size", "global",
+                  columns=(("x", "m"), ("y", "m"), ("half_size", "m"))),
+        ArraySpec("map/vertices", (capacity.vertices, 2), "float64", ("sample", "vertex", "xy"), "m",
+                  "map geometry's vertices (map/rings says which ring each belongs to); rows >= map/vertex_count are 0",
+                  "global", columns=(("x", "m"), ("y", "m")), per_sample=True, compress_level=1),
+        ArraySpec("map/rings", (capacity.rings, len(MAP_RING_COLUMNS)), "int32", ("sample", "ring", "column"), one,
+                  "one row per polygon ring or line: layer (index into attrs car1.map.layers), record piece, part, "
+                  "kind (0 exterior, 1 hole, 2 line), first vertex, vertex count; rows >= map/ring_count are 0",
+                  columns=MAP_RING_COLUMNS, per_sample=True),
+        ArraySpec("map/vertex_count", (), "int32", ("sample",), one, "number of valid rows in map/vertices"),
+        ArraySpec("map/ring_count", (), "int32", ("sample",), one, "number of valid rows in map/rings"),
+    ]
+    for protocol in MAP_PROTOCOLS:
+        for grid in GRIDS_STORED:
+            specs.append(ArraySpec(
+                f"map/{protocol}_{grid.name}", (len(MAP_CLASSES), *grid.shape), "uint8",
+                ("sample", "map_class", f"x_{grid.name}", f"y_{grid.name}"), one,
+                f"map layers of the sample as stored (no augmentation) under the {protocol} protocol, "
+                "classes in attrs car1.map.classes, 1 = the class covers the cell",
+                f"ref, grid {grid.name} (attrs car1.grids)", per_sample=True))
+    return specs
+
+
+def store_arrays(radar_capacity: int, box_capacity: int, jpeg_capacity: int,
+                 map_capacity: MapCapacity | None = None) -> tuple[ArraySpec, ...]:
+    """Every array of a store, per-sample shape first-axis-less (the map layers' with
+    ``map_capacity``: a store prepared with them)."""
     n_cam, n_radar = len(CAMERA_ORDER), len(RADAR_ORDER)
     xyz = (("x", "m"), ("y", "m"), ("z", "m"))
     one = DIMENSIONLESS
@@ -382,8 +429,12 @@ def store_layouts(path: str | Path, meta: dict) -> dict[str, ArrayLayout]:
     """Every array of a store as car1 prepare writes it, from its attrs car1 (``meta``)."""
     num_samples = _attr_count(meta, path, "num_samples", least=0)
     per = _attr_count(meta, path, "samples_per_shard")
+    map_capacity = None
+    if meta.get("map") is not None:  # a store prepared with its map layers
+        map_capacity = MapCapacity(_attr_count(meta, path, "map", "vertex_capacity"),
+                                   _attr_count(meta, path, "map", "ring_capacity"))
     specs = store_arrays(_attr_count(meta, path, "radar", "capacity"), _attr_count(meta, path, "boxes", "capacity"),
-                         _attr_count(meta, path, "jpeg_capacity"))
+                         _attr_count(meta, path, "jpeg_capacity"), map_capacity)
     return {s.name: ArrayLayout((num_samples, *s.sample_shape), s.dtype, per, s.per_sample) for s in specs}
 
 
@@ -756,6 +807,8 @@ class StoreTables:
     category: np.ndarray  # (boxes,) int16 index into category_names
     lidar_radar_points: np.ndarray  # (boxes,) int32 num_lidar_pts + num_radar_pts (the label protocols select on it)
     category_names: tuple[str, ...] = ()  # attrs car1.categories
+    map_vertex_count: np.ndarray | None = None  # (rows,) int32, a store with map layers only
+    map_ring_count: np.ndarray | None = None  # (rows,) int32
 
     @classmethod
     def read(cls, store_path: str | Path) -> "StoreTables":
@@ -774,6 +827,12 @@ class StoreTables:
         box_count, radar_count, jpeg_size = whole("boxes/count"), whole("radar/count"), whole("camera/jpeg_size")
         image_size, category, tokens = whole("camera/image_size"), whole("boxes/category"), whole("sample/token")
         check_store_tables(store_path, meta, layouts, valid, box_count, radar_count, jpeg_size, image_size, category, tokens)
+        map_counts = {}
+        if "map/vertex_count" in layouts:
+            for name, capacity_of in (("map/vertex_count", "map/vertices"), ("map/ring_count", "map/rings")):
+                counts = whole(name)
+                _first_outside(store_path, name, layouts, counts, 0, layouts[capacity_of].shape[1], "its capacity")
+                map_counts[name.replace("/", "_")] = counts.astype(np.int32)
         vehicle_index = np.array([c in set(vehicle_categories) for c in categories] + [False], dtype=bool)
         box_count = box_count.astype(np.int64)
         footprints = whole("boxes/footprint")
@@ -796,6 +855,7 @@ class StoreTables:
             lidar_radar_points=(whole("boxes/num_lidar_pts").astype(np.int32)
                                 + whole("boxes/num_radar_pts").astype(np.int32))[keep],
             category_names=tuple(categories),
+            **map_counts,
         )
 
     def nbytes(self) -> int:

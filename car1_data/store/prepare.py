@@ -75,7 +75,11 @@ from car1_data.store.layout import (
     encode_token,
     read_car1_attrs,
     store_arrays,
+    stored_content_options,
 )
+from car1_data.store.layout import MapCapacity
+from car1_data.store.prepare_map import MAP_MODES, map_attrs, map_rows, resolve_maps, stored_map_half_size
+from car1_data.nuscenes.map_expansion import MapExpansion
 
 ON_ERROR = ("fail", "skip")
 MISSING_SWEEPS = ("fail", "skip")
@@ -107,6 +111,7 @@ class PrepareOptions:
     part: tuple[int, int] | None = None  # (I, N): only the shards k with k % N == I; --finalize marks complete
     finalize: bool = False  # only check that every shard is present and whole, and mark the store complete
     lookup_threads: int = 16  # file lookups in flight at start-up (a shared filesystem's metadata server answers many at once)
+    map: str = "auto"  # the map layers: auto (when every location's map expansion is there), on, off
 
     def content_options(self) -> dict:
         """The options a store's content depends on (hashed; a resume must match them)."""
@@ -125,6 +130,9 @@ class PrepareOptions:
             "missing_sweeps": self.missing_sweeps,
             "limit": self.limit,
             "vehicle_categories": list(self.vehicle_categories) if self.vehicle_categories else None,
+            # only when stored: stores prepared before the option keep their hash (and resume);
+            # "auto" counts as what it resolved to (prepare() replaces it before any store is touched)
+            **({"map": True} if self.map == "on" else {}),
         }
 
     def options_hash(self) -> str:
@@ -142,6 +150,7 @@ class PrepareOptions:
             (self.samples_per_shard >= 1, f"--samples-per-shard {self.samples_per_shard}: must be at least 1"),
             (self.workers >= 1, f"--workers {self.workers}: must be at least 1"),
             (self.lookup_threads >= 1, f"--lookup-threads {self.lookup_threads}: must be at least 1"),
+            (self.map in MAP_MODES, f"--map {self.map}: choose one of {', '.join(MAP_MODES)}"),
             (self.on_error in ON_ERROR, f"--on-error {self.on_error}: choose fail or skip"),
             (self.missing_sweeps in MISSING_SWEEPS, f"--missing-sweeps {self.missing_sweeps}: choose fail or skip"),
             (self.limit is None or self.limit >= 1, f"--limit {self.limit}: must be at least 1"),
@@ -169,9 +178,12 @@ class StoreLayout:
     jpeg_capacity: int
     categories: tuple[str, ...]
     scene_names: tuple[str, ...]
+    scene_locations: tuple[str, ...] = ()  # the map location of each scene of scene_names
+    map_capacity: MapCapacity | None = None  # None: no map layers
+    map_half_size: float = 0.0
 
     def specs(self) -> tuple[ArraySpec, ...]:
-        return store_arrays(self.radar_capacity, self.box_capacity, self.jpeg_capacity)
+        return store_arrays(self.radar_capacity, self.box_capacity, self.jpeg_capacity, self.map_capacity)
 
 
 # --------------------------------------------------------------------------- one sample
@@ -186,12 +198,15 @@ class SampleError(Exception):
         self.message = message
 
 
-def prepare_sample(sample: SampleInfo, options: PrepareOptions, layout: StoreLayout) -> dict[str, np.ndarray]:
-    """Every stored array's row for one sample."""
+def prepare_sample(sample: SampleInfo, options: PrepareOptions, layout: StoreLayout,
+                   maps: dict[str, MapExpansion] | None = None) -> dict[str, np.ndarray]:
+    """Every stored array's row for one sample (``maps``: the decoded map expansion of each
+    location, for a store with map layers)."""
     row: dict[str, np.ndarray] = {}
     row["sample/token"] = encode_token(sample.token)
     row["sample/timestamp"] = np.int64(sample.timestamp)
-    row["sample/scene"] = np.int32(layout.scene_names.index(sample.scene_name))
+    scene = layout.scene_names.index(sample.scene_name)
+    row["sample/scene"] = np.int32(scene)
     row["sample/ego_to_global"] = sample.ego_to_global
     row["sample/valid"] = np.uint8(1)
 
@@ -255,6 +270,10 @@ def prepare_sample(sample: SampleInfo, options: PrepareOptions, layout: StoreLay
         vis, target = rasterise_vehicle_labels(footprints, anns.visibility, is_vehicle, grid)
         row[f"bev/visibility_{grid.name}"] = vis
         row[f"bev/vehicle_{grid.name}"] = target
+
+    if layout.map_capacity is not None:
+        row.update(map_rows(sample.token, sample.ego_to_global, maps[layout.scene_locations[scene]],
+                            layout.map_capacity, layout.map_half_size))
     return row
 
 
@@ -267,17 +286,24 @@ def _pad(values: np.ndarray, rows: int, fill=0) -> np.ndarray:
 # --------------------------------------------------------------------------- one shard
 
 _TICKS = None  # per worker process: the queue that carries per-sample progress to the parent
+_MAPS = None  # per worker process: the decoded map expansions, sent once when it starts (not with every shard)
 
 
-def _init_worker(ticks) -> None:
+def _init_worker(ticks, maps=None) -> None:
     import cv2
 
     cv2.setNumThreads(1)  # one process per core; OpenCV's own threads would oversubscribe
-    global _TICKS
-    _TICKS = ticks
+    global _TICKS, _MAPS
+    _TICKS, _MAPS = ticks, maps
 
 
-def write_shard(shard: int, start: int, samples: Sequence[SampleInfo], options: PrepareOptions, layout: StoreLayout) -> dict:
+def _write_shard_in_worker(shard: int, start: int, samples: Sequence[SampleInfo], options: PrepareOptions,
+                           layout: StoreLayout) -> dict:
+    return write_shard(shard, start, samples, options, layout, _MAPS)
+
+
+def write_shard(shard: int, start: int, samples: Sequence[SampleInfo], options: PrepareOptions, layout: StoreLayout,
+                maps: dict[str, MapExpansion] | None = None) -> dict:
     """Prepare ``samples`` (rows start..start+len) and write them as whole shards, then the
     shard's marker. Returns the marker's content.
 
@@ -306,7 +332,7 @@ def write_shard(shard: int, start: int, samples: Sequence[SampleInfo], options: 
     radar_points = 0
     for k, sample in enumerate(samples):
         try:
-            row = prepare_sample(sample, options, layout)
+            row = prepare_sample(sample, options, layout, maps)
         except (Car1InputError, RadarPcdError, FileNotFoundError) as err:
             if options.on_error == "fail":
                 raise SampleError(sample.token, str(err)) from None
@@ -374,7 +400,7 @@ def directory_bytes(path: Path) -> int:
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
 
-def build_layout(index: NuScenesIndex, options: PrepareOptions) -> StoreLayout:
+def build_layout(index: NuScenesIndex, options: PrepareOptions, with_maps: bool = False) -> StoreLayout:
     if options.image_format == "original":
         w, h = IMAGE_WIDTH, IMAGE_HEIGHT
     else:
@@ -401,10 +427,14 @@ def build_layout(index: NuScenesIndex, options: PrepareOptions) -> StoreLayout:
         jpeg_capacity=jpeg_capacity,
         categories=tuple(categories),
         scene_names=tuple(s.name for s in index.scenes),
+        scene_locations=tuple(s.location for s in index.scenes),
+        map_capacity=MapCapacity() if with_maps else None,
+        map_half_size=stored_map_half_size() if with_maps else 0.0,
     )
 
 
-def store_attrs(index: NuScenesIndex, options: PrepareOptions, layout: StoreLayout) -> dict:
+def store_attrs(index: NuScenesIndex, options: PrepareOptions, layout: StoreLayout,
+                maps: dict[str, MapExpansion] | None = None) -> dict:
     return {
         "schema_version": SCHEMA_VERSION,
         "complete": False,
@@ -447,6 +477,7 @@ def store_attrs(index: NuScenesIndex, options: PrepareOptions, layout: StoreLayo
              "night": is_night(s.description), "rain": is_rain(s.description)}
             for s in index.scenes
         ],
+        "map": map_attrs(layout.map_capacity, layout.map_half_size, maps) if layout.map_capacity else None,
         "skipped": [],
         "num_valid": None,
     }
@@ -534,7 +565,8 @@ def _existing_store_state(path: Path, options: PrepareOptions) -> str:
         raise Car1InputError(f"{path} exists and is not a car1 store; remove it or pass --overwrite") from None
     if meta.get("options_hash") != options.options_hash():
         theirs, ours = meta.get("options", {}), options.content_options()
-        diff = ", ".join(f"{k}: {theirs.get(k)!r} there, {ours[k]!r} now" for k in ours if theirs.get(k) != ours[k])
+        diff = ", ".join(f"{k}: {theirs.get(k)!r} there, {ours.get(k)!r} now" for k in {**ours, **theirs}
+                         if theirs.get(k) != ours.get(k))
         state = "complete" if meta.get("complete") else "partial"
         raise Car1InputError(f"{path}: a {state} store prepared with other options ({diff}); pass --overwrite to replace it")
     return "complete" if meta.get("complete") else "resume"
@@ -580,15 +612,17 @@ def parse_part(text: str) -> tuple[int, int]:
     return i, n
 
 
-def prepare_split(index: NuScenesIndex, options: PrepareOptions) -> PrepareSummary:
-    """Write (or resume, or confirm) the store of one split, or only ``options.part`` of it."""
+def prepare_split(index: NuScenesIndex, options: PrepareOptions,
+                  maps: dict[str, MapExpansion] | None = None) -> PrepareSummary:
+    """Write (or resume, or confirm) the store of one split, or only ``options.part`` of it
+    (``maps``: the decoded map expansions when ``options.map`` is on)."""
     started = time.perf_counter()
     path = store_path(options.out, options.split)
     progress_dir = progress_path(options.out, options.split)
     state = "new" if options.overwrite else _existing_store_state(path, options)
     if state == "complete":
         return _complete_summary(path, options)
-    layout = build_layout(index, options)
+    layout = build_layout(index, options, with_maps=options.map == "on")
     per = options.samples_per_shard
     mine = part_shards(-(-len(index) // per), options.part)
     done: set[int] = set()
@@ -598,7 +632,7 @@ def prepare_split(index: NuScenesIndex, options: PrepareOptions) -> PrepareSumma
     check_shard_files(index, [k for k in mine if k not in done], options, layout.jpeg_capacity)
     if options.overwrite:  # the old store goes only once the files are known to be there
         _existing_store_state(path, options)
-    if state == "new" and not _create_store_once(path, layout, options, store_attrs(index, options, layout)):
+    if state == "new" and not _create_store_once(path, layout, options, store_attrs(index, options, layout, maps)):
         if _existing_store_state(path, options) == "complete":  # another part created it: same options?
             return _complete_summary(path, options)
     progress_dir.mkdir(parents=True, exist_ok=True)
@@ -608,7 +642,7 @@ def prepare_split(index: NuScenesIndex, options: PrepareOptions) -> PrepareSumma
     bar = tqdm(total=sum(samples_of(k) for k in mine), initial=sum(samples_of(k) for k in done),
                desc=desc, unit="sample", disable=not options.progress, dynamic_ncols=True)
     try:
-        _run_shards(todo, index, options, layout, bar, path)
+        _run_shards(todo, index, options, layout, bar, path, maps)
     finally:
         bar.close()
     if options.part is not None:
@@ -674,7 +708,8 @@ def _abort_error(err: BaseException, shard: int, path: Path, options: PrepareOpt
     return PrepareAborted(f"{what}; queued shards were cancelled; {_resumable(path, options)}")
 
 
-def _run_shards(todo, index: NuScenesIndex, options: PrepareOptions, layout: StoreLayout, bar, path: Path) -> None:
+def _run_shards(todo, index: NuScenesIndex, options: PrepareOptions, layout: StoreLayout, bar, path: Path,
+                maps: dict[str, MapExpansion] | None = None) -> None:
     """Write the shards ``todo`` [(k, start)]; the first error of any kind stops everything
     at once (queued shards cancelled, running workers terminated: their shards have no
     marker and are redone on resume) and is raised as one clear line."""
@@ -683,7 +718,7 @@ def _run_shards(todo, index: NuScenesIndex, options: PrepareOptions, layout: Sto
         _init_worker(None)
         for k, start in todo:
             try:
-                marker = write_shard(k, start, index.samples.span(start, start + per), options, layout)
+                marker = write_shard(k, start, index.samples.span(start, start + per), options, layout, maps)
             except Exception as err:
                 raise _abort_error(err, k, path, options) from None
             bar.update(marker["samples"])
@@ -692,10 +727,11 @@ def _run_shards(todo, index: NuScenesIndex, options: PrepareOptions, layout: Sto
     with context.Manager() as manager:
         ticks = manager.Queue()
         pool = cf.ProcessPoolExecutor(max_workers=min(options.workers, len(todo)), mp_context=context,
-                                      initializer=_init_worker, initargs=(ticks,))
+                                      initializer=_init_worker, initargs=(ticks, maps))
         try:
             # a shard's samples go as columns (SampleColumns.span): its SampleInfo are built in the worker
-            shard_of = {pool.submit(write_shard, k, start, index.samples.span(start, start + per), options, layout): k
+            shard_of = {pool.submit(_write_shard_in_worker, k, start, index.samples.span(start, start + per), options,
+                                    layout): k
                         for k, start in todo}
             pending = set(shard_of)
             while pending:
@@ -820,6 +856,8 @@ def finalize_split(options: PrepareOptions) -> PrepareSummary:
     checked and marked complete."""
     started = time.perf_counter()
     path = store_path(options.out, options.split)
+    if options.map == "auto" and path.exists():  # auto is what the parts resolved it to
+        options = replace(options, map="on" if stored_content_options(path).get("map") else "off")
     state = _existing_store_state(path, options)
     if state == "new":
         raise Car1InputError(f"{path}: no store to finalize; run the parts first (car1 prepare ... --part I/N)")
@@ -842,7 +880,11 @@ def prepare(options: PrepareOptions, splits: list[str] | None = None) -> list[Pr
         return [finalize_split(split_options) for split_options in per_split]
     indexes = _build_indexes(options, names)
     release_freed_memory()
-    return [prepare_split(index, split_options) for index, split_options in zip(indexes, per_split)]
+    # the map expansions every split's scenes use, decoded once (before any store is touched)
+    say = tqdm.write if options.progress else (lambda line: None)
+    maps = resolve_maps(options.map, options.dataroot, [s.location for index in indexes for s in index.scenes], say)
+    per_split = [replace(split_options, map="on" if maps is not None else "off") for split_options in per_split]
+    return [prepare_split(index, split_options, maps) for index, split_options in zip(indexes, per_split)]
 
 
 def release_freed_memory() -> None:

@@ -17,6 +17,7 @@ same seed, epoch and index give the same sample whichever worker (or how many) l
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import threading
 from pathlib import Path
@@ -48,7 +49,7 @@ from car1_data.training.augment import (
     warp_image,
 )
 from car1_data.training.corruptions import Corruption
-from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, RADAR_POINT_COLUMNS, BevGrid
+from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, MAP_PROTOCOLS, RADAR_POINT_COLUMNS, BevGrid
 from car1_data.errors import Car1InputError
 from car1_data.nuscenes.images import dct_scaled_size, scale_matrix
 from car1_data.labels import (LabelProtocol, cover_from_visibility_map, protocol_boxes, protocol_by_name, protocol_cover,
@@ -57,6 +58,7 @@ from car1_data.nuscenes.radar_accumulate import encode_radar_features
 from car1_data.nuscenes.radar_pcd import RadarFilter, radar_filter_by_name, radar_keep_mask
 from car1_data.training import radar_history
 from car1_data.store.layout import ProcessReaders, StoreTables, read_car1_attrs
+from car1_data.map_layers import local_map_from_arrays, map_view, rasterise_map, reach_half_size
 
 LABEL_GRIDS: tuple[BevGrid, ...] = (GRID_200, GRID_256)
 # "float32": ImageNet-normalised RGB, ready for the network; "uint8": RGB 0..255, 4x fewer
@@ -103,7 +105,7 @@ class Car1Dataset(Dataset):
                  image_dtype: str = "float32", warp_images: bool = True, label_protocol: str = "exact",
                  extra_label_protocols: Sequence[str] = (), modality_dropout: float = 0.0,
                  corruption: Corruption | None = None, radar_sweeps: int | None = None,
-                 sweep_dropout: float = 0.0):
+                 sweep_dropout: float = 0.0, map_protocol: str | None = None):
         self.store_path = str(store_path)
         self.modality_dropout = check_modality_dropout(modality_dropout)
         self.corruption = corruption
@@ -133,6 +135,8 @@ class Car1Dataset(Dataset):
         self.epoch = 0
         self.store_identity = store_identity(self.store_path)
         self.tables = StoreTables.read(self.store_path)
+        # map layers (map_200, map_256) under this protocol; None: none
+        self.map_protocol = check_map_protocol(map_protocol, self.store_path, bev_aug if self.augment else None)
         try:
             self.label_protocol = protocol_by_name(label_protocol)
             self.extra_label_protocols = tuple(protocol_by_name(name) for name in extra_label_protocols)
@@ -288,23 +292,25 @@ class Car1Dataset(Dataset):
         rng = self.rng(index, epoch)
         if self.augment:
             # draw order is fixed (BEV, then cameras in CAMERA_ORDER): part of the seeding contract
-            M = bev_transform(sample_bev_augmentation(rng, self.bev_aug))
+            bev = sample_bev_augmentation(rng, self.bev_aug)
+            M, flips = bev_transform(bev), (bev.flip_x, bev.flip_y)
             image_params = [sample_image_augmentation(rng, self.image_aug) for _ in CAMERA_ORDER]
         else:
-            M = np.eye(4)
+            M, flips = np.eye(4), (False, False)
             image_params = [eval_image_augmentation(self.image_aug)] * len(CAMERA_ORDER)
         dropped_to = radar_history.sweep_dropout_keep(self.seed, epoch, index, self.sweep_dropout, self.stored_sweeps)
-        sample = self.load(int(index), M, image_params, rng, stored_out, sweeps=dropped_to)
+        sample = self.load(int(index), M, image_params, rng, stored_out, sweeps=dropped_to, bev_flips=flips)
         if self.modality_dropout > 0:
             sample["modality_present"] = draw_modality_dropout(self.seed, epoch, index, self.modality_dropout)
         return sample
 
     def load(self, index: int, M: np.ndarray, image_params: Sequence[ImageAugParams],
              rng: np.random.Generator | None = None, stored_out: np.ndarray | None = None,
-             sweeps: int | None = None) -> dict[str, Any]:
+             sweeps: int | None = None, bev_flips: tuple[bool, bool] | None = None) -> dict[str, Any]:
         """Sample ``index`` under a given BEV transform M and per-camera image augmentations
         (``stored_out``: where to decode the stored images when not warping; ``sweeps``: each
-        radar's newest so many sweeps only, besides the dataset's ``radar_sweeps``)."""
+        radar's newest so many sweeps only, besides the dataset's ``radar_sweeps``; ``bev_flips``:
+        the flips M was built with, for the map layers: see map_layers.map_view)."""
         M = check_bev_transform(M)
         row = int(self.rows[index])
         tables = self.tables
@@ -371,6 +377,8 @@ class Car1Dataset(Dataset):
             target, valid = protocol_labels(protocol, *cover, variant="vis40")
             sample[f"target_200@{protocol.name}"] = target[None]
             sample[f"valid_200@{protocol.name}"] = valid[None]
+        if self.map_protocol is not None:
+            sample.update(self.map_layers(row, M, bev_flips))
         return sample
 
     def radar(self, row: int, rng: np.random.Generator | None, sweeps: int | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -421,6 +429,50 @@ class Car1Dataset(Dataset):
         footprints = transform_footprints(self.tables.footprints[lo:hi], M)
         return protocol_cover(protocol, footprints, self.tables.visibility[lo:hi],
                               self.protocol_boxes[protocol.name][lo:hi], grid)
+
+
+    def map_layers(self, row: int, M: np.ndarray, flips: tuple[bool, bool] | None = None) -> dict[str, np.ndarray]:
+        """``map_200`` and ``map_256`` (6, n, n) uint8 of a store row under the dataset's map
+        protocol, in the cells of ``target_*``: as stored under the identity, else rasterised
+        from the stored geometry at the view M gives (``flips``: those M was built with)."""
+        protocol = self.map_protocol
+        if np.array_equal(M, np.eye(4)) and not any(flips or ()):
+            return {f"map_{grid.name}": self._row(f"map/{protocol}_{grid.name}", row) for grid in (GRID_200, GRID_256)}
+        vertex_count, ring_count = int(self.tables.map_vertex_count[row]), int(self.tables.map_ring_count[row])
+        square = self._row("map/square", row)
+        try:
+            local = local_map_from_arrays({"map_square": square, "map_vertices": self._row("map/vertices", row)[:vertex_count],
+                                           "map_rings": self._row("map/rings", row)[:ring_count]})
+        except ValueError as err:
+            raise Car1InputError(f"{self.store_path}: row {row} of map/rings: {err} (damaged store); prepare it again") from None
+        view = map_view(self._row("sample/ego_to_global", row), M, flips)
+        # every cell the view shows must lie in the square the geometry was clipped to
+        reach = math.hypot(view.x - square[0], view.y - square[1]) + GRID_256.extent / view.scale * math.sqrt(0.5)
+        if reach > square[2]:
+            raise Car1InputError(f"{self.store_path}: row {row}: this BEV augmentation reaches {reach:.1f} m from the "
+                                 f"ego, the store's map geometry {square[2]:.1f} m; use smaller BEV augmentation ranges")
+        return {f"map_{grid.name}": rasterise_map(local, view, grid, protocol) for grid in (GRID_200, GRID_256)}
+
+
+def check_map_protocol(map_protocol: str | None, store_path: str, bev_aug: BevAugConfig | None) -> str | None:
+    """``map_protocol`` when the store holds map layers that serve it under ``bev_aug`` (None:
+    not augmented); a one-line Car1InputError otherwise."""
+    if map_protocol is None:
+        return None
+    if map_protocol not in MAP_PROTOCOLS:
+        raise Car1InputError(f"map protocol {map_protocol!r}: choose one of {', '.join(MAP_PROTOCOLS)}")
+    meta = read_car1_attrs(store_path).get("map")
+    if not isinstance(meta, dict):
+        raise Car1InputError(f"{store_path}: this store has no map layers; prepare it again with car1 prepare --map on "
+                             "(it needs <dataroot>/maps/expansion/<location>.json, the nuScenes map expansion v1.3)")
+    if bev_aug is not None:
+        shift = 8 * math.hypot(*bev_aug.translation_std[:2])  # 8 standard deviations: never reached in practice
+        needed = reach_half_size(GRID_256.extent, bev_aug.scale_range[0], shift)
+        if needed > float(meta.get("half_size", 0.0)) + 1e-9:
+            raise Car1InputError(f"{store_path}: its map geometry covers {meta.get('half_size')} m about the ego; the BEV "
+                                 f"augmentation (scale from {bev_aug.scale_range[0]}, translation sd "
+                                 f"{bev_aug.translation_std[:2]}) reaches {needed:.1f} m: use smaller ranges")
+    return map_protocol
 
 
 def stored_image_scale_attr(store_path: str) -> tuple[float, float]:
