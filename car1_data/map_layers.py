@@ -42,6 +42,7 @@ RING_COLUMNS: tuple[str, ...] = ("layer", "piece", "part", "kind", "first", "cou
 RING_EXTERIOR, RING_HOLE, RING_LINE = 0, 1, 2  # values of the ``kind`` column
 _LINE_LAYER_IDS = tuple(MAP_LAYERS.index(name) for name in MAP_LINE_LAYERS)
 _CLASS_LAYER_IDS = tuple(tuple(MAP_LAYERS.index(layer) for layer in MAP_CLASS_LAYERS[c]) for c in MAP_CLASSES)
+_LAYER_CLASS = np.array([next(c for c, ids in enumerate(_CLASS_LAYER_IDS) if k in ids) for k in range(len(MAP_LAYERS))])
 _POLYGON, _LINESTRING = 3, 1  # shapely type ids
 
 
@@ -230,32 +231,29 @@ def map_view(ego_to_global: np.ndarray, bev_transform: np.ndarray | None = None,
              flips: tuple[bool, bool] | None = None) -> MapView:
     """The view of a sample whose ref frame is ``ego_to_global`` (4x4) after the BEV augmentation
     ``bev_transform`` M (4x4, car1_data.training.augment.bev_transform: translation · rotation ·
-    isotropic scale · flips; None: the identity): the grid's cell at augmented q shows the map at
-    global ``ego_to_global · M⁻¹ · q``. The ego's yaw is its x axis' heading (pitch and roll
-    ignored, as BEVFusion and the devkit do). ``flips`` (flip_x, flip_y): the flips M was built
-    with; None: none where M keeps orientation, flip_x where it mirrors (a y flip is an x flip and
-    a half turn, and the devkit's rounding is not symmetric under a half turn, so pass the flips
-    that were drawn where they matter)."""
-    T = np.asarray(ego_to_global, dtype=np.float64)
-    ego_yaw = math.atan2(T[1, 0], T[0, 0])
-    centre = T[:2, 3]
-    if bev_transform is None:
-        return MapView(float(centre[0]), float(centre[1]), ego_yaw)
-    M = np.asarray(bev_transform, dtype=np.float64)
-    linear, shift = M[:2, :2], M[:2, 3]
+    isotropic scale · flips; None: the identity), as BEVFusion's LoadBEVSegmentation finds its
+    patch: A = ego_to_global · M⁻¹; centre = A's translation (x, y); yaw = the heading of A's
+    image of the view's x axis (M's flips undone first; pitch and roll enter only through that
+    heading); scale = √|det| of M's xy part. On a level pose the grid's cell at augmented q then
+    shows the map at global ``ego_to_global · M⁻¹ · q``. ``flips`` (flip_x, flip_y): the flips M
+    was built with; None: none where M keeps orientation, flip_x where it mirrors (a y flip is an
+    x flip and a half turn, and the devkit's rounding is not symmetric under a half turn, so pass
+    the flips that were drawn)."""
+    E = np.asarray(ego_to_global, dtype=np.float64)
+    M = np.eye(4) if bev_transform is None else np.asarray(bev_transform, dtype=np.float64)
+    linear = M[:2, :2]
     det = float(np.linalg.det(linear))
     if flips is None:
         flips = (det < 0, False)
     flip = np.diag([-1.0 if flips[0] else 1.0, -1.0 if flips[1] else 1.0])
     rotation_scale = linear @ flip  # M = T · R(φ) · s · F: this is R(φ) · s
     scale = math.sqrt(abs(det))
-    if scale == 0 or not np.allclose(rotation_scale / scale, _rotation2(math.atan2(rotation_scale[1, 0], rotation_scale[0, 0])), atol=1e-9):
-        raise ValueError(f"bev transform {M[:2].tolist()}: its xy part is not a rotation, isotropic scale and the flips {flips}")
     phi = math.atan2(rotation_scale[1, 0], rotation_scale[0, 0])
-    G = _rotation2(ego_yaw) @ flip @ _rotation2(-phi) @ flip  # local (unflipped view axes) -> global directions
-    view_centre = centre - G @ (flip @ shift) / scale
-    return MapView(float(view_centre[0]), float(view_centre[1]), math.atan2(G[1, 0], G[0, 0]), scale,
-                   bool(flips[0]), bool(flips[1]))
+    if scale == 0 or not np.allclose(rotation_scale / scale, _rotation2(phi), atol=1e-9):
+        raise ValueError(f"bev transform {M[:2].tolist()}: its xy part is not a rotation, isotropic scale and the flips {flips}")
+    A = E @ np.linalg.inv(M)
+    axis = A[:3, :3] @ np.array([flip[0, 0], 0.0, 0.0])  # where the view's (unflipped) x axis points
+    return MapView(float(A[0, 3]), float(A[1, 3]), math.atan2(axis[1], axis[0]), scale, bool(flips[0]), bool(flips[1]))
 
 
 def _check_grid(grid: BevGrid) -> None:
@@ -340,44 +338,44 @@ def _to_canvas(geoms: np.ndarray, view: MapView, patch: float, canvas: int) -> t
 
 def rasterise_bevfusion(local: LocalMap, view: MapView, grid: BevGrid) -> np.ndarray:
     """(6, n, n) uint8 in MAP_CLASSES order, ``[class, i, j]``: the devkit's get_map_mask at
-    ``view`` on ``grid`` (module docstring), transposed to car1's cells, then flipped as the view says."""
+    ``view`` on ``grid`` (module docstring), transposed to car1's cells, then flipped as the view
+    says. Polygon and line pieces go through shapely together (one call per operation)."""
     _check_grid(grid)
     n = grid.size
-    patch = view.patch_size(grid)
     canvas = np.zeros((len(MAP_CLASSES), n, n), dtype=np.uint8)  # the devkit's [class, row = local y, col = local x]
-    layer_class = {layer: c for c, layers in enumerate(_CLASS_LAYER_IDS) for layer in layers}
+    polygon_pieces, polygon_layers, _ = _pieces(local, polygon=True)
+    line_pieces, _, _ = _pieces(local, polygon=False)
+    pieces = np.concatenate([polygon_pieces, line_pieces])
+    if not len(pieces):
+        return canvas
+    pixels, kept = _to_canvas(pieces, view, view.patch_size(grid), n)
+    parts, part_piece = shapely.get_parts(pixels, return_index=True)
+    part_piece = kept[part_piece]
+    line_part = part_piece >= len(polygon_pieces)
+    keep = np.where(line_part, shapely.get_type_id(parts) == _LINESTRING, shapely.get_type_id(parts) == _POLYGON)
+    keep &= ~shapely.is_empty(parts)
+    parts, part_piece, line_part = parts[keep], part_piece[keep], line_part[keep]
 
-    geoms, layers, _ = _pieces(local, polygon=True)
-    if len(geoms):
-        pixels, kept = _to_canvas(geoms, view, patch, n)
-        parts, part_piece = shapely.get_parts(pixels, return_index=True)
-        polygonal = (shapely.get_type_id(parts) == _POLYGON) & ~shapely.is_empty(parts)
-        parts, part_piece = parts[polygonal], part_piece[polygonal]
-        rings, ring_part = shapely.get_rings(parts, return_index=True)
-        coords, ring_of_coord = shapely.get_coordinates(rings, return_index=True)
-        points = np.round(coords).astype(np.int32)
-        ring_arrays = np.split(points, np.cumsum(np.bincount(ring_of_coord, minlength=len(rings)))[:-1])
-        is_exterior = np.append(True, ring_part[1:] != ring_part[:-1])
-        ring_piece = part_piece[ring_part]
-        bounds = np.flatnonzero(np.append(True, ring_piece[1:] != ring_piece[:-1]))
-        for lo, hi in zip(bounds, np.append(bounds[1:], len(rings))):
-            mask = canvas[layer_class[int(layers[kept[ring_piece[lo]]])]]
-            cv2.fillPoly(mask, [ring_arrays[r] for r in range(lo, hi) if is_exterior[r]], 1)
-            holes = [ring_arrays[r] for r in range(lo, hi) if not is_exterior[r]]
-            if holes:
-                cv2.fillPoly(mask, holes, 0)
+    # polygons: per record piece, in map order, its exteriors filled with 1 in one call, then its holes with 0
+    rings, ring_part = shapely.get_rings(parts[~line_part], return_index=True)
+    coords, ring_of_coord = shapely.get_coordinates(rings, return_index=True)
+    points = np.round(coords).astype(np.int32)  # half to even, as the devkit's np.array(coords).round()
+    ring_points = np.split(points, np.cumsum(np.bincount(ring_of_coord, minlength=len(rings)))[:-1])
+    is_exterior = np.append(True, ring_part[1:] != ring_part[:-1])
+    ring_piece = part_piece[~line_part][ring_part]
+    starts = np.flatnonzero(np.append(True, ring_piece[1:] != ring_piece[:-1]))
+    for lo, hi in zip(starts, np.append(starts[1:], len(rings))):
+        mask = canvas[_LAYER_CLASS[polygon_layers[ring_piece[lo]]]]
+        cv2.fillPoly(mask, [ring_points[r] for r in range(lo, hi) if is_exterior[r]], 1)
+        holes = [ring_points[r] for r in range(lo, hi) if not is_exterior[r]]
+        if holes:
+            cv2.fillPoly(mask, holes, 0)
 
-    geoms, layers, _ = _pieces(local, polygon=False)
-    if len(geoms):
-        pixels, _kept = _to_canvas(geoms, view, patch, n)
-        parts = shapely.get_parts(pixels)
-        parts = parts[(shapely.get_type_id(parts) == _LINESTRING) & ~shapely.is_empty(parts)]
-        coords, line_of_coord = shapely.get_coordinates(parts, return_index=True)
-        points = coords.astype(np.int32)  # truncation toward zero, as np.asarray(coords, np.int32)
-        lines = np.split(points, np.cumsum(np.bincount(line_of_coord, minlength=len(parts)))[:-1])
-        divider = MAP_CLASSES.index("divider")
-        if lines:
-            cv2.polylines(canvas[divider], lines, False, 1, 2)
+    # lines: every part of every divider, 2 px wide, from truncated coordinates (the union: one call)
+    coords, line_of_coord = shapely.get_coordinates(parts[line_part], return_index=True)
+    lines = np.split(coords.astype(np.int32), np.cumsum(np.bincount(line_of_coord, minlength=int(line_part.sum())))[:-1])
+    if line_part.any():
+        cv2.polylines(canvas[MAP_CLASSES.index("divider")], lines, False, 1, 2)
     return _flipped(canvas.transpose(0, 2, 1), view)
 
 
@@ -403,27 +401,31 @@ def _ring_edges(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return idx[:-1][same], ring[:-1][same]
 
 
-def _polygon_cells(points: np.ndarray, rings: np.ndarray, n: int) -> np.ndarray:
-    """(n, n) bool: cell centres (i, j) inside the union of the polygons (exterior minus its
-    holes). A winding count along each row i: each edge crossing row i adds ±1 to the cells right
-    of the crossing (its direction times the ring's orientation, negative for a hole)."""
+def _polygon_cells(points: np.ndarray, rings: np.ndarray, ring_class: np.ndarray, classes: int, n: int) -> np.ndarray:
+    """(classes, n, n) bool: cell centres (i, j) inside the union of the class's polygons
+    (exterior minus its holes). A winding count down each column j: an edge crossing column j
+    adds ±1 (its direction times its ring's orientation, negated for a hole) to the cells below
+    the crossing (i greater), summed by one cumulative sum along i (contiguous rows: fast)."""
+    out_shape = (classes, n + 1, n)
     if not len(rings):
-        return np.zeros((n, n), dtype=bool)
+        return np.zeros((classes, n, n), dtype=bool)
     start, ring = _ring_edges(rings)
     a1, b1 = points[start, 0], points[start, 1]
     a2, b2 = points[start + 1, 0], points[start + 1, 1]
     area = np.bincount(ring, weights=a1 * b2 - a2 * b1, minlength=len(rings))  # twice the signed area
     sign = np.sign(area) * np.where(rings[:, 3] == RING_HOLE, -1.0, 1.0)
-    weight = np.sign(a2 - a1) * sign[ring]
-    row_lo = np.clip(np.ceil(np.minimum(a1, a2)), 0, n).astype(np.int64)  # rows k with min <= k < max
-    row_hi = np.clip(np.ceil(np.maximum(a1, a2)), 0, n).astype(np.int64)
-    rows_per_edge = np.maximum(row_hi - row_lo, 0) * (weight != 0)
-    edge = np.repeat(np.arange(len(a1)), rows_per_edge)
-    row = row_lo[edge] + np.arange(len(edge)) - np.repeat(np.cumsum(rows_per_edge) - rows_per_edge, rows_per_edge)
-    b = b1[edge] + (row - a1[edge]) * (b2[edge] - b1[edge]) / (a2[edge] - a1[edge])
-    first_cell = np.clip(np.floor(b) + 1, 0, n).astype(np.int64)  # cells j > b
-    winding = np.bincount(row * (n + 1) + first_cell, weights=weight[edge], minlength=n * (n + 1)).reshape(n, n + 1)
-    return np.cumsum(winding[:, :n], axis=1) > 0.5
+    weight = (-np.sign(b2 - b1) * sign[ring]).astype(np.int32)
+    col_lo = np.clip(np.ceil(np.minimum(b1, b2)), 0, n).astype(np.int64)  # columns k with min <= k < max
+    col_hi = np.clip(np.ceil(np.maximum(b1, b2)), 0, n).astype(np.int64)
+    cols_per_edge = np.maximum(col_hi - col_lo, 0) * (weight != 0)
+    edge = np.repeat(np.arange(len(a1)), cols_per_edge)
+    col = col_lo[edge] + np.arange(len(edge)) - np.repeat(np.cumsum(cols_per_edge) - cols_per_edge, cols_per_edge)
+    a = a1[edge] + (col - b1[edge]) * (a2[edge] - a1[edge]) / (b2[edge] - b1[edge])
+    first_cell = np.clip(np.floor(a) + 1, 0, n).astype(np.int64)  # cells i > a
+    winding = np.zeros(out_shape, dtype=np.int32)
+    np.add.at(winding.reshape(-1), (ring_class[ring[edge]] * (n + 1) + first_cell) * n + col, weight[edge])
+    np.cumsum(winding, axis=1, out=winding)
+    return winding[:, :n] > 0
 
 
 def _near_line_cells(points: np.ndarray, rings: np.ndarray, n: int, radius: float) -> np.ndarray:
@@ -473,14 +475,14 @@ def rasterise_exact(local: LocalMap, view: MapView, grid: BevGrid) -> np.ndarray
     _check_grid(grid)
     n = grid.size
     points = _index_space(local, view, grid)
-    out = np.zeros((len(MAP_CLASSES), n, n), dtype=np.uint8)
-    for c, layer_ids in enumerate(_CLASS_LAYER_IDS):
-        rings = local.rings[np.isin(local.rings[:, 0], layer_ids)]
-        if c == MAP_CLASSES.index("divider"):
-            radius = MAP_DIVIDER_HALF_WIDTH * view.scale / grid.resolution
-            out[c] = _near_line_cells(points, rings[rings[:, 3] == RING_LINE], n, radius)
-        else:
-            out[c] = _polygon_cells(points, rings[rings[:, 3] != RING_LINE], n)
+    out = np.empty((len(MAP_CLASSES), n, n), dtype=np.uint8)
+    rings = local.rings
+    ring_class = _LAYER_CLASS[rings[:, 0]]
+    polygonal = rings[:, 3] != RING_LINE
+    divider = MAP_CLASSES.index("divider")
+    out[:divider] = _polygon_cells(points, rings[polygonal], ring_class[polygonal], divider, n)
+    radius = MAP_DIVIDER_HALF_WIDTH * view.scale / grid.resolution
+    out[divider] = _near_line_cells(points, rings[~polygonal & (ring_class == divider)], n, radius)
     return _flipped(out, view)
 
 
