@@ -28,7 +28,7 @@ from car1_data.map_layers import (
 )
 from car1_data.nuscenes.map_expansion import read_map_expansion
 from car1_data.training.augment import BevAugParams, bev_transform
-from tests.conftest import NO_DEVKIT, requires_devkit
+from tests.conftest import HAS_DEVKIT, NO_DEVKIT, requires_devkit
 from tests.map_crafting import random_map
 
 CENTRE = np.array([600.0, 1700.0])
@@ -78,9 +78,6 @@ def devkit_map(synthetic_map, monkeypatch):
     monkeypatch.setattr(NuScenesMapExplorer, "mask_for_lines", staticmethod(mask_for_lines))
     root, _, _ = synthetic_map
     return NuScenesMap(dataroot=str(root), map_name="boston-seaport")
-
-
-from tests.conftest import HAS_DEVKIT  # noqa: E402  (after the fixture that uses it, for reading order)
 
 
 def devkit_classes(nusc_map, x: float, y: float, patch: float, angle_degrees: float, cells: int) -> np.ndarray:
