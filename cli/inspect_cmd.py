@@ -15,7 +15,7 @@ from car1_data.conventions import CAMERA_ORDER, MIN_TARGET_VISIBILITY, RADAR_ORD
 from car1_data.errors import Car1InputError
 from car1_data.nuscenes.index import NuScenesIndex, build_index
 from car1_data.store.prepare import progress_path, store_path
-from car1_data.store.layout import (SCHEMA_VERSION, ArrayReader, StoreTables, check_schema, read_car1_attrs, store_arrays,
+from car1_data.store.layout import (SCHEMA_VERSION, ArrayReader, MapCapacity, StoreTables, check_schema, read_car1_attrs, store_arrays,
                                     store_layouts, store_reader)
 from cli.common import input_errors_exit_2
 from cli.app import app
@@ -74,7 +74,10 @@ def _stats(values: np.ndarray) -> dict:
 def _expected_array_names(meta: dict) -> list[str]:
     """The arrays a store of this schema must have (capacities from its attrs)."""
     try:
-        specs = store_arrays(int(meta["radar"]["capacity"]), int(meta["boxes"]["capacity"]), int(meta["jpeg_capacity"]))
+        map_meta = meta.get("map")
+        map_capacity = MapCapacity(int(map_meta["vertex_capacity"]), int(map_meta["ring_capacity"])) if map_meta else None
+        specs = store_arrays(int(meta["radar"]["capacity"]), int(meta["boxes"]["capacity"]), int(meta["jpeg_capacity"]),
+                             map_capacity)
     except (KeyError, TypeError, ValueError):
         return []
     return [spec.name for spec in specs]

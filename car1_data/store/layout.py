@@ -198,6 +198,8 @@ def store_arrays(radar_capacity: int, box_capacity: int, jpeg_capacity: int,
                                frame, per_sample=True))
         specs.append(ArraySpec(f"bev/vehicle_{grid.name}", grid.shape, "uint8", dims, one,
                                f"vehicle target: bev/visibility_{grid.name} >= 2", frame, per_sample=True))
+    if map_capacity is not None:
+        specs.extend(map_arrays(map_capacity))
     return tuple(specs)
 
 

@@ -197,6 +197,9 @@ class SampleError(Exception):
         self.token = token
         self.message = message
 
+    def __reduce__(self):  # from a worker process: rebuilt with both arguments (not the one message)
+        return type(self), (self.token, self.message)
+
 
 def prepare_sample(sample: SampleInfo, options: PrepareOptions, layout: StoreLayout,
                    maps: dict[str, MapExpansion] | None = None) -> dict[str, np.ndarray]:

@@ -49,7 +49,7 @@ from car1_data.training.augment import (
     warp_image,
 )
 from car1_data.training.corruptions import Corruption
-from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, MAP_PROTOCOLS, RADAR_POINT_COLUMNS, BevGrid
+from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, MAP_DIVIDER_HALF_WIDTH, MAP_PROTOCOLS, RADAR_POINT_COLUMNS, BevGrid
 from car1_data.errors import Car1InputError
 from car1_data.nuscenes.images import dct_scaled_size, scale_matrix
 from car1_data.labels import (LabelProtocol, cover_from_visibility_map, protocol_boxes, protocol_by_name, protocol_cover,
@@ -447,7 +447,8 @@ class Car1Dataset(Dataset):
             raise Car1InputError(f"{self.store_path}: row {row} of map/rings: {err} (damaged store); prepare it again") from None
         view = map_view(self._row("sample/ego_to_global", row), M, flips)
         # every cell the view shows must lie in the square the geometry was clipped to
-        reach = math.hypot(view.x - square[0], view.y - square[1]) + GRID_256.extent / view.scale * math.sqrt(0.5)
+        reach = (math.hypot(view.x - square[0], view.y - square[1]) + GRID_256.extent / view.scale * math.sqrt(0.5)
+                 + MAP_DIVIDER_HALF_WIDTH)
         if reach > square[2]:
             raise Car1InputError(f"{self.store_path}: row {row}: this BEV augmentation reaches {reach:.1f} m from the "
                                  f"ego, the store's map geometry {square[2]:.1f} m; use smaller BEV augmentation ranges")
