@@ -173,6 +173,12 @@ def summarise_store(path: Path) -> dict:
         sweeps = whole("radar/sweeps")[valid]
         radar["sweeps_per_radar"] = {name: _stats(sweeps[:, k]) for k, name in enumerate(meta.get("radar_order", RADAR_ORDER))}
     boxes = _stats(whole("boxes/count")[valid]) if "boxes/count" in names else None
+    map_layers = None
+    if isinstance(meta.get("map"), dict) and "map/vertex_count" in names:
+        map_layers = {"classes": meta["map"].get("classes"), "protocols": meta["map"].get("protocols"),
+                      "files": meta["map"].get("files"), "half_size": meta["map"].get("half_size"),
+                      "vertices_per_sample": _stats(whole("map/vertex_count")[valid]),
+                      "rings_per_sample": _stats(whole("map/ring_count")[valid])}
 
     progress = None
     split = meta.get("split")
@@ -204,6 +210,7 @@ def summarise_store(path: Path) -> dict:
         "missing_arrays": missing,
         "radar": radar,
         "boxes_per_sample": boxes,
+        "map": map_layers,
     }
 
 
@@ -307,6 +314,14 @@ def _print_store_summary(summary: dict) -> None:
     boxes = summary["boxes_per_sample"]
     if boxes and boxes["mean"] is not None:
         print(f"boxes per sample: mean {boxes['mean']:.1f}, min {boxes['min']}, max {boxes['max']}")
+    layers = summary.get("map")
+    if layers is None:
+        print("map layers: none (car1 prepare --map on stores them)")
+    else:
+        v, r = layers["vertices_per_sample"], layers["rings_per_sample"]
+        print(f"map layers: {', '.join(layers['classes'] or [])} under {', '.join(layers['protocols'] or [])}; geometry "
+              f"within {layers['half_size']:.1f} m, vertices per sample mean {v['mean'] or 0:.0f} (max {v['max']}), rings "
+              f"mean {r['mean'] or 0:.0f} (max {r['max']}); from {', '.join((layers['files'] or {}).values())}")
 
 
 def _print_verify(result: dict) -> None:

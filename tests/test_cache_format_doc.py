@@ -73,22 +73,27 @@ def test_reading_example_runs_and_reads_the_right_things(small_store):
 def test_every_store_array_is_documented_and_vice_versa(small_store):
     import zarr
 
-    from car1_data.store.layout import read_car1_attrs, store_arrays
+    from car1_data.store.layout import MapCapacity, read_car1_attrs, store_arrays
 
     meta = read_car1_attrs(small_store)
-    specs = {s.name: s for s in store_arrays(meta["radar"]["capacity"], meta["boxes"]["capacity"], meta["jpeg_capacity"])}
+    capacities = (meta["radar"]["capacity"], meta["boxes"]["capacity"], meta["jpeg_capacity"])
+    base = {s.name for s in store_arrays(*capacities)}  # this store has no map layers (tests/test_store_map.py's have)
+    specs = {s.name: s for s in store_arrays(*capacities, MapCapacity())}
     group = zarr.open_group(str(small_store), mode="r")
     in_store = {name for name, node in group.members(max_depth=None) if isinstance(node, zarr.Array)}
     documented = documented_arrays()
     assert set(documented) == set(specs), (
         f"undocumented: {sorted(set(specs) - set(documented))}; documented but not in store_arrays: "
         f"{sorted(set(documented) - set(specs))}")
-    assert in_store == set(specs)
+    assert in_store == base and base < set(specs)
     for name, (dtype, shape, dims, units, frame) in documented.items():
         spec = specs[name]
         assert dtype == spec.dtype, f"{name}: doc says {dtype}, store has {spec.dtype}"
         sizes = [d for d in shape.strip("()").split(",") if d.strip()]
         assert len(sizes) == 1 + len(spec.sample_shape), f"{name}: doc shape {shape}"
+        assert tuple(d.strip() for d in dims.split(",")) == spec.dims and units == spec.units and frame == spec.frame, name
+        if name not in base:
+            continue
         assert group[name].ndim == len(sizes)
         attrs = group[name].attrs
         assert tuple(d.strip() for d in dims.split(",")) == spec.dims == tuple(group[name].metadata.dimension_names), name

@@ -285,3 +285,12 @@ def test_a_broken_record_with_several_workers_is_named(synth_world, tmp_path):
     last = result.stderr.strip().splitlines()[-1]
     assert "drivable_area record" in last and "cannot be clipped" in last and "expansion" in last, last
     assert "Traceback" not in result.stderr
+
+
+def test_inspect_verifies_a_store_with_map_layers(map_store):
+    result = subprocess.run([sys.executable, "-m", "cli", "inspect", str(map_store), "--verify"],
+                            capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout + result.stderr
+    line = next(ln for ln in result.stdout.splitlines() if ln.startswith("map layers:"))
+    assert "drivable_area" in line and "bevfusion, exact" in line and ("boston-seaport" in line or "singapore" in line)
+    assert "FAILED" not in result.stdout
