@@ -263,11 +263,12 @@ def _check_grid(grid: BevGrid) -> None:
 
 
 def _flipped(masks: np.ndarray, view: MapView) -> np.ndarray:
-    if view.flip_x:
-        masks = masks[:, ::-1, :]
-    if view.flip_y:
-        masks = masks[:, :, ::-1]
-    return np.ascontiguousarray(masks)
+    """(C, n, n) masks mirrored along i (flip_x) and / or j (flip_y), in place (cv2: fast)."""
+    code = {(True, False): 0, (False, True): 1, (True, True): -1}.get((view.flip_x, view.flip_y))
+    if code is not None:
+        for mask in masks:
+            cv2.flip(mask.copy(), code, dst=mask)
+    return masks
 
 
 # --------------------------------------------------------------------------- bevfusion
@@ -326,10 +327,17 @@ def _to_canvas(geoms: np.ndarray, view: MapView, patch: float, canvas: int) -> t
     x, y, angle = view.x, view.y, view.angle_degrees
     h = w = patch
     rotated_patch = _rotate_about(np.array([shapely.box(x - w / 2.0, y - h / 2.0, x + w / 2.0, y + h / 2.0)]), angle, x, y)[0]
-    clipped = shapely.intersection(geoms, rotated_patch)
+    shapely.prepare(rotated_patch)
+    # a piece in the patch's interior is its own intersection with it (no edge crosses, so the
+    # overlay gives its very vertices back): the overlay, the slow step, only where an edge crosses
+    clipped = geoms.copy()
+    crossing = ~shapely.contains_properly(rotated_patch, geoms)
+    clipped[crossing] = shapely.intersection(geoms[crossing], rotated_patch)
     kept = np.flatnonzero(~shapely.is_empty(clipped))
     local = _affine(_rotate_about(clipped[kept], -angle, x, y), 1.0, 0.0, 0.0, 1.0, -x, -y)
-    local = shapely.intersection(local, shapely.box(-w / 2.0, -h / 2.0, w / 2.0, h / 2.0))
+    bounds = shapely.bounds(local)  # likewise for the devkit's second clip, to the axis-aligned patch
+    crossing = (bounds[:, 0] < -w / 2.0) | (bounds[:, 1] < -h / 2.0) | (bounds[:, 2] > w / 2.0) | (bounds[:, 3] > h / 2.0)
+    local[crossing] = shapely.intersection(local[crossing], shapely.box(-w / 2.0, -h / 2.0, w / 2.0, h / 2.0))
     again = ~shapely.is_empty(local)
     local, kept = local[again], kept[again]
     shifted = _affine(local, 1.0, 0.0, 0.0, 1.0, -0.0 + w / 2.0, -0.0 + h / 2.0)
@@ -376,7 +384,10 @@ def rasterise_bevfusion(local: LocalMap, view: MapView, grid: BevGrid) -> np.nda
     lines = np.split(coords.astype(np.int32), np.cumsum(np.bincount(line_of_coord, minlength=int(line_part.sum())))[:-1])
     if line_part.any():
         cv2.polylines(canvas[MAP_CLASSES.index("divider")], lines, False, 1, 2)
-    return _flipped(canvas.transpose(0, 2, 1), view)
+    out = np.empty_like(canvas)
+    for c in range(len(MAP_CLASSES)):
+        cv2.transpose(canvas[c], dst=out[c])  # [row = local y, col = local x] -> car1's [i = x, j = y]
+    return _flipped(out, view)
 
 
 # --------------------------------------------------------------------------- exact
