@@ -43,7 +43,8 @@ before = int(open("/proc/self/statm").read().split()[1]) * resource.getpagesize(
 start = time.perf_counter()
 {read}
 elapsed = time.perf_counter() - start
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+# the high-water mark of this process image (ru_maxrss would carry the forking parent's across exec)
+peak = int(next(ln for ln in open("/proc/self/status") if ln.startswith("VmHWM:")).split()[1])
 print(json.dumps({{"seconds": elapsed, "peak_above_imports_mb": (peak - before) / 1024}}))
 """
 
