@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from operator import attrgetter
 from pathlib import Path
 
 import msgspec
@@ -248,8 +249,8 @@ def _node_columns(path: Path, raw: msgspec.Raw) -> tuple[np.ndarray, np.ndarray]
         except (msgspec.ValidationError, msgspec.DecodeError) as err:
             _decode(path, view, list[_Node], "node")
             raise _fail(path, f"node: the list decodes whole but not from record {len(np.concatenate(tokens)) if tokens else 0} ({err})") from None
-        tokens.append(bytes_column([n.token for n in records]))
-        xy.append(np.fromiter((v for n in records for v in (n.x, n.y)), dtype=np.float64, count=2 * len(records)).reshape(-1, 2))
+        tokens.append(bytes_column(list(map(attrgetter("token"), records))))
+        xy.append(np.stack([np.fromiter(map(attrgetter(axis), records), dtype=np.float64, count=len(records)) for axis in "xy"], axis=1))
         del records, piece
         start = cut.end() if cut else end_of_list
     if not tokens:
