@@ -102,7 +102,8 @@ def local_map(expansion: MapExpansion, x: float, y: float, half_size: float | No
     else:
         items = expansion.items_near(x - half_size, y - half_size, x + half_size, y + half_size)
         square = shapely.box(x - half_size, y - half_size, x + half_size, y + half_size)
-    items = items[expansion.item_valid[items]]
+    drawn = expansion.item_valid[items] | (expansion.item_layer[items] == MAP_LAYERS.index("drivable_area"))
+    items = items[drawn]  # the devkit's choice: invalid polygons skipped, except drivable_area's
     is_line = np.isin(expansion.item_layer[items], _LINE_LAYER_IDS)
     pieces = np.empty(len(items), dtype=object)
     for wanted, build in ((~is_line, _item_polygons), (is_line, _item_lines)):

@@ -62,8 +62,8 @@ def test_reader_gives_every_record_piece_in_devkit_order(written):
         assert len(ours) == len(rings) and all(np.array_equal(a, b) for a, b in zip(ours, rings))
         stacked = np.concatenate(rings)
         assert np.array_equal(expansion.item_bounds[k], [*stacked.min(axis=0), *stacked.max(axis=0)])
-    valid = [layer == "drivable_area" or layer in ("road_divider", "lane_divider")
-             or shapely.Polygon(rings[0], rings[1:]).is_valid for layer, _, rings in expected]
+    valid = [layer in ("road_divider", "lane_divider") or shapely.Polygon(rings[0], rings[1:]).is_valid
+             for layer, _, rings in expected]
     assert expansion.item_valid.tolist() == valid
     assert "ped_crossing" in [MAP_LAYERS[expansion.item_layer[k]] for k in np.flatnonzero(~expansion.item_valid)]  # the bow-tie
     assert expansion.vertices.dtype == np.float64

@@ -304,3 +304,23 @@ def test_local_map_arrays_round_trip_and_counts(synthetic_map):
     empty = local_map(expansion, 1e5, 1e5, 50.0)
     assert empty.num_rings == 0 and not rasterise_bevfusion(empty, MapView(1e5, 1e5, 0.0), GRID_200).any()
     assert not rasterise_exact(empty, MapView(1e5, 1e5, 0.0), GRID_200).any()
+
+
+def test_an_invalid_drivable_area_polygon_is_named_where_it_cannot_be_clipped(tmp_path):
+    """The devkit draws invalid drivable_area polygons (it checks only the other layers); GEOS
+    cannot clip a bow-tie, so the sample whose square crosses it fails with one line naming the
+    file and the record (the devkit raises GEOS's TopologyException there)."""
+    from car1_data.errors import Car1InputError
+    from tests.map_crafting import MapBuilder
+
+    b = MapBuilder()
+    bow_tie = b.drivable_area([([(0.0, 0.0), (12.0, 9.0), (12.0, 0.0), (0.0, 9.0)], [])])
+    b.area("walkway", [(100.0, 0.0), (110.0, 0.0), (110.0, 10.0)])
+    path = b.write(tmp_path)
+    expansion = read_map_expansion(tmp_path, "boston-seaport")
+    assert expansion.invalid_drivable_area() == [bow_tie]
+    with pytest.raises(Car1InputError) as info:
+        local_map(expansion, 6.0, 60.0, 57.0)  # the square's lower edge crosses the bow-tie
+    message = str(info.value)
+    assert str(path) in message and f"drivable_area record {bow_tie}" in message and "\n" not in message
+    assert local_map(expansion, 105.0, 0.0, 20.0).num_rings == 1  # samples away from it are fine

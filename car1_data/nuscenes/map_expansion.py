@@ -161,8 +161,9 @@ class MapExpansion:
       ``item_rings`` (I + 1,) int64: item k has rings ``item_rings[k]:item_rings[k + 1]``
       (a polygon: its exterior, then its holes; a line: one ring, its nodes);
       ``item_bounds`` (I, 4) float64: xmin, ymin, xmax, ymax;
-      ``item_valid`` (I,) bool: shapely's ``is_valid`` of a polygon of a layer other than
-      drivable_area (the devkit skips the invalid ones), True for drivable_area and lines.
+      ``item_valid`` (I,) bool: shapely's ``is_valid`` of a polygon item, True for lines. The
+      devkit skips invalid polygons of the layers other than drivable_area and draws invalid
+      drivable_area polygons, where GEOS may fail to clip them (:meth:`invalid_drivable_area`).
     Rings: ``ring_vertices`` (R + 1,) int64: ring r is ``vertices[ring_vertices[r]:ring_vertices[r + 1]]``,
     the nodes in file order, not closed (the last vertex is not the first repeated).
     ``vertices`` (V, 2) float64: x, y.
@@ -184,6 +185,12 @@ class MapExpansion:
     @property
     def num_items(self) -> int:
         return len(self.item_layer)
+
+    def invalid_drivable_area(self) -> list[str]:
+        """Tokens of the drivable_area records with a polygon shapely finds invalid (a sample whose
+        square such a polygon crosses cannot be clipped: local_map says which record)."""
+        bad = (self.item_layer == MAP_LAYERS.index("drivable_area")) & ~self.item_valid
+        return sorted({t.decode() for t in self.item_token[bad]})
 
     def items_near(self, xmin: float, ymin: float, xmax: float, ymax: float) -> np.ndarray:
         """Items whose bounding boxes meet the box [xmin, xmax] x [ymin, ymax], in map order (int64)."""
@@ -404,7 +411,7 @@ def _assemble(path: Path, location: str, version: str, vertices: np.ndarray, rin
     else:
         bounds = np.zeros((0, 4))
     valid = np.ones(len(item_layer), dtype=bool)
-    checked = np.flatnonzero(np.isin(item_layer, [MAP_LAYERS.index(n) for n in MAP_POLYGON_LAYERS if n != "drivable_area"]))
+    checked = np.flatnonzero(np.isin(item_layer, [MAP_LAYERS.index(n) for n in MAP_POLYGON_LAYERS]))
     if len(checked):
         rings = np.concatenate([np.arange(item_rings[k], item_rings[k + 1]) for k in checked])
         polygons = polygons_from_rings(vertices, ring_vertices, rings, np.repeat(np.arange(len(checked)), np.diff(item_rings)[checked]))
