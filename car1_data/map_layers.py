@@ -322,6 +322,22 @@ def _ring_vertex_index(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return idx, np.repeat(np.arange(len(rings)), count)
 
 
+def _pieces_meeting(local: LocalMap, view: MapView, patch: float) -> LocalMap:
+    """The LocalMap less the pieces whose bounding box misses the rotated patch's."""
+    rings = local.rings
+    if not len(rings):
+        return local
+    idx, _ = _ring_vertex_index(rings)
+    starts = np.cumsum(rings[:, 5].astype(np.int64)) - rings[:, 5]
+    points = local.vertices[idx]
+    lo, hi = np.minimum.reduceat(points, starts), np.maximum.reduceat(points, starts)
+    reach = patch / 2.0 * (abs(math.cos(view.yaw)) + abs(math.sin(view.yaw))) + 1e-6
+    meets = (lo[:, 0] <= view.x + reach) & (hi[:, 0] >= view.x - reach) & (lo[:, 1] <= view.y + reach) & (hi[:, 1] >= view.y - reach)
+    _, piece = np.unique(rings[:, 1], return_inverse=True)
+    keep = np.bincount(piece, weights=meets, minlength=piece.max() + 1)[piece] > 0
+    return LocalMap(local.x, local.y, local.half_size, local.vertices, rings[keep])
+
+
 def _to_canvas(geoms: np.ndarray, view: MapView, patch: float, canvas: int) -> tuple[np.ndarray, np.ndarray]:
     """The devkit's chain from global geometry to canvas pixels; returns (geometries, which of
     the inputs they are), the empty ones dropped where the devkit drops them."""
@@ -352,8 +368,9 @@ def rasterise_bevfusion(local: LocalMap, view: MapView, grid: BevGrid) -> np.nda
     _check_grid(grid)
     n = grid.size
     canvas = np.zeros((len(MAP_CLASSES), n, n), dtype=np.uint8)  # the devkit's [class, row = local y, col = local x]
-    polygon_pieces, polygon_layers, _ = _pieces(local, polygon=True)
-    line_pieces, _, _ = _pieces(local, polygon=False)
+    near = _pieces_meeting(local, view, view.patch_size(grid))  # the others' intersection is empty
+    polygon_pieces, polygon_layers, _ = _pieces(near, polygon=True)
+    line_pieces, _, _ = _pieces(near, polygon=False)
     pieces = np.concatenate([polygon_pieces, line_pieces])
     if not len(pieces):
         return canvas
