@@ -192,6 +192,8 @@ def local_map_from_arrays(arrays: dict[str, np.ndarray]) -> LocalMap:
     rings = np.asarray(arrays["map_rings"], dtype=np.int32).reshape(-1, len(RING_COLUMNS))
     if len(rings) and (rings[:, 4].min() < 0 or (rings[:, 4].astype(np.int64) + rings[:, 5]).max() > len(vertices)):
         raise ValueError("map_rings points past map_vertices: the arrays are not one LocalMap")
+    if len(rings) and rings[:, 5].min() < 2:
+        raise ValueError("map_rings has a ring of fewer than 2 vertices: the arrays are not one LocalMap")
     return LocalMap(float(square[0]), float(square[1]), float(square[2]), vertices, rings)
 
 
