@@ -35,7 +35,7 @@ import shapely
 
 from car1_data.conventions import MAP_CLASS_LAYERS, MAP_CLASSES, MAP_DIVIDER_HALF_WIDTH, MAP_LAYERS, MAP_LINE_LAYERS, BevGrid
 from car1_data.errors import Car1InputError
-from car1_data.nuscenes.map_expansion import MapExpansion, gather_rings, polygons_from_rings
+from car1_data.nuscenes.map_expansion import MapExpansion, gather_rings, polygons_from_rings, vertex_ranges
 
 # columns of LocalMap.rings
 RING_COLUMNS: tuple[str, ...] = ("layer", "piece", "part", "kind", "first", "count")
@@ -319,9 +319,8 @@ def _pieces(local: LocalMap, polygon: bool) -> tuple[np.ndarray, np.ndarray, np.
 
 
 def _ring_vertex_index(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    first, count = rings[:, 4].astype(np.int64), rings[:, 5].astype(np.int64)
-    idx = np.repeat(first - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
-    return idx, np.repeat(np.arange(len(rings)), count)
+    """(vertex indices, ring of each) of LocalMap rings."""
+    return vertex_ranges(rings[:, 4], rings[:, 5])
 
 
 def _pieces_meeting(local: LocalMap, view: MapView, patch: float) -> LocalMap:
@@ -449,8 +448,7 @@ def _polygon_cells(points: np.ndarray, rings: np.ndarray, ring_class: np.ndarray
     col_lo = np.clip(np.ceil(np.minimum(b1, b2)), 0, n).astype(np.int64)  # columns k with min <= k < max
     col_hi = np.clip(np.ceil(np.maximum(b1, b2)), 0, n).astype(np.int64)
     cols_per_edge = np.maximum(col_hi - col_lo, 0) * (weight != 0)
-    edge = np.repeat(np.arange(len(a1)), cols_per_edge)
-    col = col_lo[edge] + np.arange(len(edge)) - np.repeat(np.cumsum(cols_per_edge) - cols_per_edge, cols_per_edge)
+    col, edge = vertex_ranges(col_lo, cols_per_edge)
     a = a1[edge] + (col - b1[edge]) * (a2[edge] - a1[edge]) / (b2[edge] - b1[edge])
     first_cell = np.clip(np.floor(a) + 1, 0, n).astype(np.int64)  # cells i > a
     winding = np.zeros(out_shape, dtype=np.int32)
@@ -473,8 +471,7 @@ def _near_line_cells(points: np.ndarray, rings: np.ndarray, n: int, radius: floa
     row_lo = np.clip(np.ceil(np.minimum(a1, a1 + da) - pad), 0, n).astype(np.int64)
     row_hi = np.clip(np.floor(np.maximum(a1, a1 + da) + pad) + 1, 0, n).astype(np.int64)
     count = np.maximum(row_hi - row_lo, 0)
-    seg = np.repeat(np.arange(len(a1)), count)
-    row = row_lo[seg] + np.arange(len(seg)) - np.repeat(np.cumsum(count) - count, count)
+    row, seg = vertex_ranges(row_lo, count)
     with np.errstate(divide="ignore", invalid="ignore"):
         t_a = (row - pad - a1[seg]) / da[seg]
         t_b = (row + pad - a1[seg]) / da[seg]
@@ -485,8 +482,7 @@ def _near_line_cells(points: np.ndarray, rings: np.ndarray, n: int, radius: floa
     col_lo = np.clip(np.ceil(np.minimum(span0, span1) - pad), 0, n).astype(np.int64)
     col_hi = np.clip(np.floor(np.maximum(span0, span1) + pad) + 1, 0, n).astype(np.int64)
     cols = np.maximum(col_hi - col_lo, 0)
-    pair = np.repeat(np.arange(len(seg)), cols)
-    col = col_lo[pair] + np.arange(len(pair)) - np.repeat(np.cumsum(cols) - cols, cols)
+    col, pair = vertex_ranges(col_lo, cols)
     s, i = seg[pair], row[pair].astype(np.float64)
     length2 = da[s] ** 2 + db[s] ** 2
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -127,8 +127,7 @@ class GridIndex:
         hi = np.floor((bounds[:, 2:] - origin) / cell).astype(np.int64)
         nx, ny = hi[:, 0] - lo[:, 0] + 1, hi[:, 1] - lo[:, 1] + 1
         count = nx * ny
-        item = np.repeat(np.arange(len(bounds), dtype=np.int64), count)
-        k = np.arange(int(count.sum()), dtype=np.int64) - np.repeat(np.cumsum(count) - count, count)  # k-th cell of its item
+        k, item = vertex_ranges(np.zeros(len(count), dtype=np.int64), count)  # the k-th cell of its item
         cx = lo[item, 0] + k // ny[item]
         cy = lo[item, 1] + k % ny[item]
         flat = cx * shape[1] + cy
@@ -209,10 +208,14 @@ def gather_rings(ring_vertices: np.ndarray, rings: np.ndarray) -> tuple[np.ndarr
     """(vertex indices, position in ``rings`` of each) of the rings ``rings``, where ring r has
     vertices ``ring_vertices[r]:ring_vertices[r + 1]``."""
     rings = np.asarray(rings, dtype=np.int64)
-    first = ring_vertices[rings]
-    counts = ring_vertices[rings + 1] - first
-    idx = np.repeat(first - np.cumsum(counts) + counts, counts) + np.arange(int(counts.sum()))
-    return idx, np.repeat(np.arange(len(rings)), counts)
+    return vertex_ranges(ring_vertices[rings], ring_vertices[rings + 1] - ring_vertices[rings])
+
+
+def vertex_ranges(first: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(indices, range of each) of the ranges ``first[k]:first[k] + count[k]``, concatenated."""
+    first, count = np.asarray(first, dtype=np.int64), np.asarray(count, dtype=np.int64)
+    idx = np.repeat(first - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
+    return idx, np.repeat(np.arange(len(first)), count)
 
 
 # --------------------------------------------------------------------------- reading
