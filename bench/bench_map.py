@@ -146,10 +146,12 @@ def main() -> None:
     print(reads, flush=True)
 
     small_file = small_root / "maps" / "expansion" / f"{LOCATION}.json"
+    load = os.getloadavg()[0]
     lines = [
         "## Map layers: rasterisation against the devkit's get_map_mask, and the map expansion reader (bench/bench_map.py)",
         "",
-        f"{machine_line()}, OMP_NUM_THREADS=1, nuscenes-devkit's get_map_mask with its MultiLineString loop patched. Synthetic "
+        f"{machine_line()}, OMP_NUM_THREADS=1, load average {load:.1f} at the end (the cores are shared: compare "
+        "within a row), nuscenes-devkit's get_map_mask with its MultiLineString loop patched. Synthetic "
         f"v1.3 maps (the real slice has no map expansion): `small` ({small_file.stat().st_size / 1e3:.0f} KB, "
         f"{rows['small']['items']} record pieces) and `city` ({blocks[0]}x{blocks[1]} blocks, {size_mb:.0f} MB, "
         f"{rows['city']['items']} record pieces of the 7 layers plus the lanes, road segments, road blocks and "
