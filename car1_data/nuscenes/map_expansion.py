@@ -30,6 +30,7 @@ from pathlib import Path
 
 import msgspec
 import numpy as np
+import shapely
 
 from car1_data.conventions import MAP_LAYERS, MAP_LINE_LAYERS, MAP_POLYGON_LAYERS
 from car1_data.errors import Car1InputError
@@ -197,11 +198,6 @@ class MapExpansion:
         b = self.item_bounds[candidates]
         keep = (b[:, 0] <= xmax) & (b[:, 2] >= xmin) & (b[:, 1] <= ymax) & (b[:, 3] >= ymin)
         return candidates[keep].astype(np.int64)
-
-    def ring_coordinates(self, rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(vertices, ring of each vertex) of the given rings, concatenated (the second counts 0, 1, ...)."""
-        idx, ring_of_vertex = gather_rings(self.ring_vertices, rings)
-        return self.vertices[idx], ring_of_vertex
 
 
 def gather_rings(ring_vertices: np.ndarray, rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -403,8 +399,6 @@ def read_map_expansion(dataroot: str | Path, location: str, index_cell: float = 
 def _assemble(path: Path, location: str, version: str, vertices: np.ndarray, ring_item: np.ndarray, ring_count: np.ndarray,
               item_layer: np.ndarray, item_record: np.ndarray, item_token: np.ndarray, index_cell: float) -> MapExpansion:
     """The offsets, bounds, validity and index of the decoded rings."""
-    import shapely
-
     ring_vertices = np.zeros(len(ring_count) + 1, dtype=np.int64)
     np.cumsum(ring_count, out=ring_vertices[1:])
     item_rings = np.searchsorted(ring_item, np.arange(len(item_layer) + 1)).astype(np.int64)
@@ -427,8 +421,6 @@ def polygons_from_rings(vertices: np.ndarray, ring_vertices: np.ndarray, rings: 
     """shapely Polygons, in bulk, from rings ``rings`` (row numbers into ``ring_vertices``) of which
     ring k belongs to polygon ``polygon_of_ring[k]`` (non-decreasing; each polygon's exterior
     first, then its holes). Rings are closed where they are not."""
-    import shapely
-
     idx, ring_of_vertex = gather_rings(ring_vertices, rings)
     linear_rings = shapely.linearrings(vertices[idx], indices=ring_of_vertex)
     return shapely.polygons(linear_rings, indices=polygon_of_ring)
