@@ -35,7 +35,7 @@ import shapely
 
 from car1_data.conventions import MAP_CLASS_LAYERS, MAP_CLASSES, MAP_DIVIDER_HALF_WIDTH, MAP_LAYERS, MAP_LINE_LAYERS, BevGrid
 from car1_data.errors import Car1InputError
-from car1_data.nuscenes.map_expansion import MapExpansion, gather_rings, polygons_from_rings
+from car1_data.nuscenes.map_expansion import MapExpansion, gather_rings, polygons_from_rings, vertex_ranges
 
 # columns of LocalMap.rings
 RING_COLUMNS: tuple[str, ...] = ("layer", "piece", "part", "kind", "first", "count")
@@ -102,7 +102,8 @@ def local_map(expansion: MapExpansion, x: float, y: float, half_size: float | No
     else:
         items = expansion.items_near(x - half_size, y - half_size, x + half_size, y + half_size)
         square = shapely.box(x - half_size, y - half_size, x + half_size, y + half_size)
-    items = items[expansion.item_valid[items]]
+    drawn = expansion.item_valid[items] | (expansion.item_layer[items] == MAP_LAYERS.index("drivable_area"))
+    items = items[drawn]  # the devkit's choice: invalid polygons skipped, except drivable_area's
     is_line = np.isin(expansion.item_layer[items], _LINE_LAYER_IDS)
     pieces = np.empty(len(items), dtype=object)
     for wanted, build in ((~is_line, _item_polygons), (is_line, _item_lines)):
@@ -191,6 +192,8 @@ def local_map_from_arrays(arrays: dict[str, np.ndarray]) -> LocalMap:
     rings = np.asarray(arrays["map_rings"], dtype=np.int32).reshape(-1, len(RING_COLUMNS))
     if len(rings) and (rings[:, 4].min() < 0 or (rings[:, 4].astype(np.int64) + rings[:, 5]).max() > len(vertices)):
         raise ValueError("map_rings points past map_vertices: the arrays are not one LocalMap")
+    if len(rings) and rings[:, 5].min() < 2:
+        raise ValueError("map_rings has a ring of fewer than 2 vertices: the arrays are not one LocalMap")
     return LocalMap(float(square[0]), float(square[1]), float(square[2]), vertices, rings)
 
 
@@ -263,11 +266,12 @@ def _check_grid(grid: BevGrid) -> None:
 
 
 def _flipped(masks: np.ndarray, view: MapView) -> np.ndarray:
-    if view.flip_x:
-        masks = masks[:, ::-1, :]
-    if view.flip_y:
-        masks = masks[:, :, ::-1]
-    return np.ascontiguousarray(masks)
+    """(C, n, n) masks mirrored along i (flip_x) and / or j (flip_y), in place (cv2: fast)."""
+    code = {(True, False): 0, (False, True): 1, (True, True): -1}.get((view.flip_x, view.flip_y))
+    if code is not None:
+        for mask in masks:
+            cv2.flip(mask.copy(), code, dst=mask)
+    return masks
 
 
 # --------------------------------------------------------------------------- bevfusion
@@ -315,9 +319,24 @@ def _pieces(local: LocalMap, polygon: bool) -> tuple[np.ndarray, np.ndarray, np.
 
 
 def _ring_vertex_index(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    first, count = rings[:, 4].astype(np.int64), rings[:, 5].astype(np.int64)
-    idx = np.repeat(first - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
-    return idx, np.repeat(np.arange(len(rings)), count)
+    """(vertex indices, ring of each) of LocalMap rings."""
+    return vertex_ranges(rings[:, 4], rings[:, 5])
+
+
+def _pieces_meeting(local: LocalMap, view: MapView, patch: float) -> LocalMap:
+    """The LocalMap less the pieces whose bounding box misses the rotated patch's."""
+    rings = local.rings
+    if not len(rings):
+        return local
+    idx, _ = _ring_vertex_index(rings)
+    starts = np.cumsum(rings[:, 5].astype(np.int64)) - rings[:, 5]
+    points = local.vertices[idx]
+    lo, hi = np.minimum.reduceat(points, starts), np.maximum.reduceat(points, starts)
+    reach = patch / 2.0 * (abs(math.cos(view.yaw)) + abs(math.sin(view.yaw))) + 1e-6
+    meets = (lo[:, 0] <= view.x + reach) & (hi[:, 0] >= view.x - reach) & (lo[:, 1] <= view.y + reach) & (hi[:, 1] >= view.y - reach)
+    _, piece = np.unique(rings[:, 1], return_inverse=True)
+    keep = np.bincount(piece, weights=meets, minlength=piece.max() + 1)[piece] > 0
+    return LocalMap(local.x, local.y, local.half_size, local.vertices, rings[keep])
 
 
 def _to_canvas(geoms: np.ndarray, view: MapView, patch: float, canvas: int) -> tuple[np.ndarray, np.ndarray]:
@@ -326,10 +345,17 @@ def _to_canvas(geoms: np.ndarray, view: MapView, patch: float, canvas: int) -> t
     x, y, angle = view.x, view.y, view.angle_degrees
     h = w = patch
     rotated_patch = _rotate_about(np.array([shapely.box(x - w / 2.0, y - h / 2.0, x + w / 2.0, y + h / 2.0)]), angle, x, y)[0]
-    clipped = shapely.intersection(geoms, rotated_patch)
+    shapely.prepare(rotated_patch)
+    # a piece in the patch's interior is its own intersection with it (no edge crosses, so the
+    # overlay gives its very vertices back): the overlay, the slow step, only where an edge crosses
+    clipped = geoms.copy()
+    crossing = ~shapely.contains_properly(rotated_patch, geoms)
+    clipped[crossing] = shapely.intersection(geoms[crossing], rotated_patch)
     kept = np.flatnonzero(~shapely.is_empty(clipped))
     local = _affine(_rotate_about(clipped[kept], -angle, x, y), 1.0, 0.0, 0.0, 1.0, -x, -y)
-    local = shapely.intersection(local, shapely.box(-w / 2.0, -h / 2.0, w / 2.0, h / 2.0))
+    bounds = shapely.bounds(local)  # likewise for the devkit's second clip, to the axis-aligned patch
+    crossing = (bounds[:, 0] < -w / 2.0) | (bounds[:, 1] < -h / 2.0) | (bounds[:, 2] > w / 2.0) | (bounds[:, 3] > h / 2.0)
+    local[crossing] = shapely.intersection(local[crossing], shapely.box(-w / 2.0, -h / 2.0, w / 2.0, h / 2.0))
     again = ~shapely.is_empty(local)
     local, kept = local[again], kept[again]
     shifted = _affine(local, 1.0, 0.0, 0.0, 1.0, -0.0 + w / 2.0, -0.0 + h / 2.0)
@@ -343,8 +369,9 @@ def rasterise_bevfusion(local: LocalMap, view: MapView, grid: BevGrid) -> np.nda
     _check_grid(grid)
     n = grid.size
     canvas = np.zeros((len(MAP_CLASSES), n, n), dtype=np.uint8)  # the devkit's [class, row = local y, col = local x]
-    polygon_pieces, polygon_layers, _ = _pieces(local, polygon=True)
-    line_pieces, _, _ = _pieces(local, polygon=False)
+    near = _pieces_meeting(local, view, view.patch_size(grid))  # the others' intersection is empty
+    polygon_pieces, polygon_layers, _ = _pieces(near, polygon=True)
+    line_pieces, _, _ = _pieces(near, polygon=False)
     pieces = np.concatenate([polygon_pieces, line_pieces])
     if not len(pieces):
         return canvas
@@ -376,7 +403,10 @@ def rasterise_bevfusion(local: LocalMap, view: MapView, grid: BevGrid) -> np.nda
     lines = np.split(coords.astype(np.int32), np.cumsum(np.bincount(line_of_coord, minlength=int(line_part.sum())))[:-1])
     if line_part.any():
         cv2.polylines(canvas[MAP_CLASSES.index("divider")], lines, False, 1, 2)
-    return _flipped(canvas.transpose(0, 2, 1), view)
+    out = np.empty_like(canvas)
+    for c in range(len(MAP_CLASSES)):
+        cv2.transpose(canvas[c], dst=out[c])  # [row = local y, col = local x] -> car1's [i = x, j = y]
+    return _flipped(out, view)
 
 
 # --------------------------------------------------------------------------- exact
@@ -418,8 +448,7 @@ def _polygon_cells(points: np.ndarray, rings: np.ndarray, ring_class: np.ndarray
     col_lo = np.clip(np.ceil(np.minimum(b1, b2)), 0, n).astype(np.int64)  # columns k with min <= k < max
     col_hi = np.clip(np.ceil(np.maximum(b1, b2)), 0, n).astype(np.int64)
     cols_per_edge = np.maximum(col_hi - col_lo, 0) * (weight != 0)
-    edge = np.repeat(np.arange(len(a1)), cols_per_edge)
-    col = col_lo[edge] + np.arange(len(edge)) - np.repeat(np.cumsum(cols_per_edge) - cols_per_edge, cols_per_edge)
+    col, edge = vertex_ranges(col_lo, cols_per_edge)
     a = a1[edge] + (col - b1[edge]) * (a2[edge] - a1[edge]) / (b2[edge] - b1[edge])
     first_cell = np.clip(np.floor(a) + 1, 0, n).astype(np.int64)  # cells i > a
     winding = np.zeros(out_shape, dtype=np.int32)
@@ -442,8 +471,7 @@ def _near_line_cells(points: np.ndarray, rings: np.ndarray, n: int, radius: floa
     row_lo = np.clip(np.ceil(np.minimum(a1, a1 + da) - pad), 0, n).astype(np.int64)
     row_hi = np.clip(np.floor(np.maximum(a1, a1 + da) + pad) + 1, 0, n).astype(np.int64)
     count = np.maximum(row_hi - row_lo, 0)
-    seg = np.repeat(np.arange(len(a1)), count)
-    row = row_lo[seg] + np.arange(len(seg)) - np.repeat(np.cumsum(count) - count, count)
+    row, seg = vertex_ranges(row_lo, count)
     with np.errstate(divide="ignore", invalid="ignore"):
         t_a = (row - pad - a1[seg]) / da[seg]
         t_b = (row + pad - a1[seg]) / da[seg]
@@ -454,8 +482,7 @@ def _near_line_cells(points: np.ndarray, rings: np.ndarray, n: int, radius: floa
     col_lo = np.clip(np.ceil(np.minimum(span0, span1) - pad), 0, n).astype(np.int64)
     col_hi = np.clip(np.floor(np.maximum(span0, span1) + pad) + 1, 0, n).astype(np.int64)
     cols = np.maximum(col_hi - col_lo, 0)
-    pair = np.repeat(np.arange(len(seg)), cols)
-    col = col_lo[pair] + np.arange(len(pair)) - np.repeat(np.cumsum(cols) - cols, cols)
+    col, pair = vertex_ranges(col_lo, cols)
     s, i = seg[pair], row[pair].astype(np.float64)
     length2 = da[s] ** 2 + db[s] ** 2
     with np.errstate(divide="ignore", invalid="ignore"):

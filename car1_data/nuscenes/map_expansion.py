@@ -25,10 +25,12 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from operator import attrgetter
 from pathlib import Path
 
 import msgspec
 import numpy as np
+import shapely
 
 from car1_data.conventions import MAP_LAYERS, MAP_LINE_LAYERS, MAP_POLYGON_LAYERS
 from car1_data.errors import Car1InputError
@@ -126,8 +128,7 @@ class GridIndex:
         hi = np.floor((bounds[:, 2:] - origin) / cell).astype(np.int64)
         nx, ny = hi[:, 0] - lo[:, 0] + 1, hi[:, 1] - lo[:, 1] + 1
         count = nx * ny
-        item = np.repeat(np.arange(len(bounds), dtype=np.int64), count)
-        k = np.arange(int(count.sum()), dtype=np.int64) - np.repeat(np.cumsum(count) - count, count)  # k-th cell of its item
+        k, item = vertex_ranges(np.zeros(len(count), dtype=np.int64), count)  # the k-th cell of its item
         cx = lo[item, 0] + k // ny[item]
         cy = lo[item, 1] + k % ny[item]
         flat = cx * shape[1] + cy
@@ -160,8 +161,9 @@ class MapExpansion:
       ``item_rings`` (I + 1,) int64: item k has rings ``item_rings[k]:item_rings[k + 1]``
       (a polygon: its exterior, then its holes; a line: one ring, its nodes);
       ``item_bounds`` (I, 4) float64: xmin, ymin, xmax, ymax;
-      ``item_valid`` (I,) bool: shapely's ``is_valid`` of a polygon of a layer other than
-      drivable_area (the devkit skips the invalid ones), True for drivable_area and lines.
+      ``item_valid`` (I,) bool: shapely's ``is_valid`` of a polygon item, True for lines. The
+      devkit skips invalid polygons of the layers other than drivable_area and draws invalid
+      drivable_area polygons, where GEOS may fail to clip them (:meth:`invalid_drivable_area`).
     Rings: ``ring_vertices`` (R + 1,) int64: ring r is ``vertices[ring_vertices[r]:ring_vertices[r + 1]]``,
     the nodes in file order, not closed (the last vertex is not the first repeated).
     ``vertices`` (V, 2) float64: x, y.
@@ -184,6 +186,12 @@ class MapExpansion:
     def num_items(self) -> int:
         return len(self.item_layer)
 
+    def invalid_drivable_area(self) -> list[str]:
+        """Tokens of the drivable_area records with a polygon shapely finds invalid (a sample whose
+        square such a polygon crosses cannot be clipped: local_map says which record)."""
+        bad = (self.item_layer == MAP_LAYERS.index("drivable_area")) & ~self.item_valid
+        return sorted({t.decode() for t in self.item_token[bad]})
+
     def items_near(self, xmin: float, ymin: float, xmax: float, ymax: float) -> np.ndarray:
         """Items whose bounding boxes meet the box [xmin, xmax] x [ymin, ymax], in map order (int64)."""
         candidates = self.index.query(xmin, ymin, xmax, ymax)
@@ -191,20 +199,19 @@ class MapExpansion:
         keep = (b[:, 0] <= xmax) & (b[:, 2] >= xmin) & (b[:, 1] <= ymax) & (b[:, 3] >= ymin)
         return candidates[keep].astype(np.int64)
 
-    def ring_coordinates(self, rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(vertices, ring of each vertex) of the given rings, concatenated (the second counts 0, 1, ...)."""
-        idx, ring_of_vertex = gather_rings(self.ring_vertices, rings)
-        return self.vertices[idx], ring_of_vertex
-
 
 def gather_rings(ring_vertices: np.ndarray, rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(vertex indices, position in ``rings`` of each) of the rings ``rings``, where ring r has
     vertices ``ring_vertices[r]:ring_vertices[r + 1]``."""
     rings = np.asarray(rings, dtype=np.int64)
-    first = ring_vertices[rings]
-    counts = ring_vertices[rings + 1] - first
-    idx = np.repeat(first - np.cumsum(counts) + counts, counts) + np.arange(int(counts.sum()))
-    return idx, np.repeat(np.arange(len(rings)), counts)
+    return vertex_ranges(ring_vertices[rings], ring_vertices[rings + 1] - ring_vertices[rings])
+
+
+def vertex_ranges(first: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(indices, range of each) of the ranges ``first[k]:first[k] + count[k]``, concatenated."""
+    first, count = np.asarray(first, dtype=np.int64), np.asarray(count, dtype=np.int64)
+    idx = np.repeat(first - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
+    return idx, np.repeat(np.arange(len(first)), count)
 
 
 # --------------------------------------------------------------------------- reading
@@ -248,8 +255,8 @@ def _node_columns(path: Path, raw: msgspec.Raw) -> tuple[np.ndarray, np.ndarray]
         except (msgspec.ValidationError, msgspec.DecodeError) as err:
             _decode(path, view, list[_Node], "node")
             raise _fail(path, f"node: the list decodes whole but not from record {len(np.concatenate(tokens)) if tokens else 0} ({err})") from None
-        tokens.append(bytes_column([n.token for n in records]))
-        xy.append(np.fromiter((v for n in records for v in (n.x, n.y)), dtype=np.float64, count=2 * len(records)).reshape(-1, 2))
+        tokens.append(bytes_column(list(map(attrgetter("token"), records))))
+        xy.append(np.stack([np.fromiter(map(attrgetter(axis), records), dtype=np.float64, count=len(records)) for axis in "xy"], axis=1))
         del records, piece
         start = cut.end() if cut else end_of_list
     if not tokens:
@@ -392,8 +399,6 @@ def read_map_expansion(dataroot: str | Path, location: str, index_cell: float = 
 def _assemble(path: Path, location: str, version: str, vertices: np.ndarray, ring_item: np.ndarray, ring_count: np.ndarray,
               item_layer: np.ndarray, item_record: np.ndarray, item_token: np.ndarray, index_cell: float) -> MapExpansion:
     """The offsets, bounds, validity and index of the decoded rings."""
-    import shapely
-
     ring_vertices = np.zeros(len(ring_count) + 1, dtype=np.int64)
     np.cumsum(ring_count, out=ring_vertices[1:])
     item_rings = np.searchsorted(ring_item, np.arange(len(item_layer) + 1)).astype(np.int64)
@@ -403,7 +408,7 @@ def _assemble(path: Path, location: str, version: str, vertices: np.ndarray, rin
     else:
         bounds = np.zeros((0, 4))
     valid = np.ones(len(item_layer), dtype=bool)
-    checked = np.flatnonzero(np.isin(item_layer, [MAP_LAYERS.index(n) for n in MAP_POLYGON_LAYERS if n != "drivable_area"]))
+    checked = np.flatnonzero(np.isin(item_layer, [MAP_LAYERS.index(n) for n in MAP_POLYGON_LAYERS]))
     if len(checked):
         rings = np.concatenate([np.arange(item_rings[k], item_rings[k + 1]) for k in checked])
         polygons = polygons_from_rings(vertices, ring_vertices, rings, np.repeat(np.arange(len(checked)), np.diff(item_rings)[checked]))
@@ -416,8 +421,6 @@ def polygons_from_rings(vertices: np.ndarray, ring_vertices: np.ndarray, rings: 
     """shapely Polygons, in bulk, from rings ``rings`` (row numbers into ``ring_vertices``) of which
     ring k belongs to polygon ``polygon_of_ring[k]`` (non-decreasing; each polygon's exterior
     first, then its holes). Rings are closed where they are not."""
-    import shapely
-
     idx, ring_of_vertex = gather_rings(ring_vertices, rings)
     linear_rings = shapely.linearrings(vertices[idx], indices=ring_of_vertex)
     return shapely.polygons(linear_rings, indices=polygon_of_ring)
