@@ -103,8 +103,13 @@ class Car1Dataset(Dataset):
                  image_dtype: str = "float32", warp_images: bool = True, label_protocol: str = "exact",
                  extra_label_protocols: Sequence[str] = (), modality_dropout: float = 0.0,
                  corruption: Corruption | None = None, radar_sweeps: int | None = None,
-                 sweep_dropout: float = 0.0):
+                 sweep_dropout: float = 0.0, map_protocol: str | None = None):
         self.store_path = str(store_path)
+        # the map layers' protocol (map_200 / map_256 per sample); None: no map layers
+        self.map_protocol = map_protocol
+        if map_protocol is not None:  # the map side of issue 25 replaces this
+            raise Car1InputError(f"{self.store_path}: this store has no map layers (map_protocol {map_protocol!r}); "
+                                 "prepare it again with car1 prepare --map on")
         self.modality_dropout = check_modality_dropout(modality_dropout)
         self.corruption = corruption
         self.warp_images = bool(warp_images)

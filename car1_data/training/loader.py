@@ -27,7 +27,8 @@ from car1_data.errors import Car1InputError
 BATCH_KEYS_STACKED = ("intrinsics", "image_transform", "cam_to_ref", "bev_transform") + tuple(
     f"{kind}_{grid.name}" for grid in LABEL_GRIDS for kind in ("target", "valid")
 )
-OPTIONAL_KEYS_STACKED = ("modality_present",)  # stacked when the samples carry them (Car1Dataset)
+# stacked when the samples carry them (Car1Dataset): modality dropout, the map layers (B, 6, n, n)
+OPTIONAL_KEYS_STACKED = ("modality_present", "map_200", "map_256")
 IMAGE_KEYS = ("images", "stored_images")  # network inputs, or decoded stored images for the device warp
 EXTRA_LABEL_KEY_MARK = "@"  # target_200@NAME / valid_200@NAME: labels of other protocols (Car1Dataset)
 

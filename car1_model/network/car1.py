@@ -15,7 +15,8 @@ Batch contract (what the loader of issue 5 produces; B samples, cameras in ``CAM
 ``radar_features``  (N_total, 42) float32 network input features of the points.
 ``radar_offsets``   (B,) int64 cumulative end index of each sample's points (Pointcept's
                     "offset"); a sample may have no points, the whole batch may have none.
-``target_200``, ``valid_200`` (B, 1, 200, 200); ``target_256``, ``valid_256`` (B, 1, 256, 256):
+``target_200``, ``valid_200`` (B, 1, 200, 200); ``target_256``, ``valid_256`` (B, 1, 256, 256);
+``map_200`` (B, 6, 200, 200), ``map_256`` (B, 6, 256, 256) uint8 0/1 (map tasks):
                     used by :func:`car1_model.training.losses.car1_loss`, not by the network.
 ``token``           list[str], not used by the network.
 ``modality_present`` optional (B, 2) bool [camera, radar] (``car1 train --modality-dropout``): a
@@ -29,6 +30,10 @@ Output: a dict with
 ``aux_logits``  auxiliary logits from the fused features: (B, 1, 200, 200) at GRID_200
                 (``head.aux_grid`` 200, the authors'; compared with target_200 / valid_200) or
                 (B, 1, 256, 256) at GRID_256 (car1 v1; target_256 / valid_256);
+``map_logits``  (B, 6, 200, 200) map-layer logits at GRID_200 in MAP_CLASSES order (cfg.task
+                map or multitask; then ``map_aux_logits`` as ``aux_logits``, 6 channels; compared
+                with the batch's ``map_200`` / ``map_256``). A map-only model has no
+                ``logits_200`` / ``aux_logits``.
 ``modality_weights`` (B, 2, 256, 256) [camera, radar], only when both ran: the softmax fusion's
                 weights, or the gated fusion's gates averaged over channels.
 """
@@ -39,7 +44,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from car1_data.conventions import CAMERA_ORDER, GRID_256
+from car1_data.conventions import CAMERA_ORDER, GRID_256, MAP_CLASSES
 
 from .config import CaR1Config, preset
 from .deformable_attention import build_deformable
@@ -88,12 +93,24 @@ class CaR1(nn.Module):
             cfg.fusion,
         )
         head = cfg.head
-        if head.aux_grid == 200:
-            self.aux_head = SegmentationHead(cfg.fusion.channels, head.aux_channels, head.prior_probability, head.convs)
-        else:
-            self.aux_head = LogitHead(cfg.fusion.channels, head.aux_channels, head.prior_probability, head.convs)
+        # built in this order so a vehicle model's initial weights are those of car1 before the
+        # map task (the same draws), and a multitask model's vehicle side is the vehicle model's
+        self.aux_head = build_aux_head(cfg, head.prior_probability, 1) if cfg.predicts_vehicles else None
         self.decoder = build_decoder(cfg.fusion.channels, cfg.unet)
-        self.head = SegmentationHead(self.decoder.out_channels, head.channels, head.prior_probability, head.convs)
+        self.head = (SegmentationHead(self.decoder.out_channels, head.channels, head.prior_probability, head.convs)
+                     if cfg.predicts_vehicles else None)
+        if cfg.predicts_map:
+            if len(head.map_prior_probability) != len(MAP_CLASSES):
+                raise ValueError(f"head.map_prior_probability: {len(MAP_CLASSES)} values, one per map class {MAP_CLASSES}")
+            self.map_aux_head = build_aux_head(cfg, head.map_prior_probability, len(MAP_CLASSES))
+            self.map_head = SegmentationHead(self.decoder.out_channels, head.channels, head.map_prior_probability,
+                                             head.convs, len(MAP_CLASSES))
+        else:
+            self.map_aux_head = self.map_head = None
+
+    def heads(self) -> list[nn.Module]:
+        """The heads this model's task has: vehicle (main, aux), map (main, aux)."""
+        return [m for m in (self.head, self.aux_head, self.map_head, self.map_aux_head) if m is not None]
 
     def dense_bev_modules(self) -> list[nn.Module]:
         """The dense 2-D convolution blocks on the 256 / 200 grids: the lifted volume's conv, the
@@ -104,7 +121,7 @@ class CaR1(nn.Module):
             modules += self.camera.dense_bev_modules()
         if self.radar is not None:
             modules.append(self.radar.neck)
-        return modules + [self.fusion, self.decoder, self.head, self.aux_head]
+        return modules + [self.fusion, self.decoder, *self.heads()]
 
     def bev_channels_last(self) -> "CaR1":
         """Dense BEV weights in channels_last (NHWC) memory format, which cuDNN's tensor-core
@@ -133,7 +150,12 @@ class CaR1(nn.Module):
                present: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """``present``: the batch's ``modality_present`` (per-sample dropout; both BEVs given)."""
         fused, weights = self.fusion(camera_bev, radar_bev, present)
-        out = {"logits_200": self.head(self.decoder(fused)), "aux_logits": self.aux_head(fused)}
+        decoded = self.decoder(fused)
+        out: dict[str, torch.Tensor] = {}
+        if self.head is not None:
+            out.update(logits_200=self.head(decoded), aux_logits=self.aux_head(fused))
+        if self.map_head is not None:
+            out.update(map_logits=self.map_head(decoded), map_aux_logits=self.map_aux_head(fused))
         if weights is not None:
             out["modality_weights"] = weights
         return out
@@ -154,6 +176,14 @@ class CaR1(nn.Module):
         radar_bev = self.encode_radar(batch, voxels) if use_radar else None
         present = batch.get("modality_present") if use_camera and use_radar else None
         return self.decode(camera_bev, radar_bev, present)
+
+
+def build_aux_head(cfg: CaR1Config, prior, out_channels: int) -> nn.Module:
+    """An auxiliary head on the fused features: resampled to the 200 grid (head.aux_grid 200,
+    the authors') or at the 256 grid (car1 v1)."""
+    head = cfg.head
+    kind = SegmentationHead if head.aux_grid == 200 else LogitHead
+    return kind(cfg.fusion.channels, head.aux_channels, prior, head.convs, out_channels)
 
 
 def build_car1(name_or_config: str | CaR1Config = "full", **overrides: Any) -> CaR1:

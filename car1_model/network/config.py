@@ -19,6 +19,10 @@ from typing import Any, Literal
 
 Mode = Literal["fusion", "camera", "radar"]
 MODES: tuple[str, ...] = ("fusion", "camera", "radar")
+# What the network predicts: "vehicle" (the vehicle head and its aux head), "map" (the map
+# layers' head and its aux head: car1_data.conventions.MAP_CLASSES), "multitask" (all four).
+TASKS: tuple[str, ...] = ("vehicle", "map", "multitask")
+MAP_LOSSES: tuple[str, ...] = ("bce", "focal")
 
 
 NECKS: tuple[str, ...] = ("lssfpn", "fpn")
@@ -212,8 +216,16 @@ class HeadConfig:
     # about the share of vehicle cells in nuScenes BEV maps, so training does not spend its
     # first hundreds of steps pulling a 0.5 prior down to it.
     prior_probability: float = 0.02
+    # Initial probability of each map class (MAP_CLASSES order) in the map heads' logit biases,
+    # for the same reason: about each class's share of the cells within 50 m in nuScenes
+    # (drivable area about 0.4 of them, thin or rare layers a few percent). Estimates, not
+    # measured here (the real slice has no map expansion); only the first steps depend on them,
+    # and a 0.5 start would spend them pulling stop lines (~1 %) down.
+    map_prior_probability: tuple[float, ...] = (0.4, 0.02, 0.05, 0.01, 0.02, 0.03)
 
     def __post_init__(self) -> None:
+        if not all(0.0 < p < 1.0 for p in self.map_prior_probability):
+            raise ValueError(f"head.map_prior_probability {self.map_prior_probability}: each in (0, 1)")
         if self.aux_grid not in (200, 256):
             raise ValueError(f"head.aux_grid {self.aux_grid!r}: choose 200 or 256")
         if self.convs < 1:
@@ -228,9 +240,15 @@ class LossConfig:
     # over the whole batch, 0 when the batch has no vehicle cell); "smoothed": car1 v1's
     # 1 - (2I + 1) / (|P| + |T| + 1).
     dice: str = "smp"
+    # The map layers' loss (map tasks): "bce", the CaR1 authors' MultiBinaryBCELoss (per-class
+    # BCE averaged over the classes); "focal", BEVFusion's per-class sigmoid focal loss (gamma 2,
+    # no alpha), summed over the classes as BEVFusion's trainer adds them. Either + aux_weight x
+    # the same on the aux map head.
+    map_loss: str = "bce"
 
     def __post_init__(self) -> None:
         _check_choice("loss.dice", self.dice, ("smp", "smoothed"))
+        _check_choice("loss.map_loss", self.map_loss, MAP_LOSSES)
 
 
 # Config dicts without "schema" (checkpoints of car1 before the authors' network became
@@ -239,14 +257,16 @@ SCHEMA = 2
 # Fields added within schema 2, with the value a network saved before them was built with: a
 # checkpoint's config that lacks one is read with that value, so it rebuilds (and evaluates,
 # and resumes) the network it was trained as. One entry per such field.
-VALUES_BEFORE_THE_FIELD: dict[str, dict[str, Any]] = {
+VALUES_BEFORE_THE_FIELD: dict[str, Any] = {
     "ptv3": {"bn_eps": 1e-5, "bn_momentum": 0.1},  # torch's BatchNorm defaults, until issue 27
+    "task": "vehicle",  # a top-level field: its value itself (vehicle heads only, until issue 25)
 }
 
 
 @dataclass(frozen=True)
 class CaR1Config:
     mode: str = "fusion"
+    task: str = "vehicle"  # TASKS: which heads the network has
     image: ImageBackboneConfig = field(default_factory=ImageBackboneConfig)
     deformable: DeformableConfig = field(default_factory=DeformableConfig)
     view: ViewTransformConfig = field(default_factory=ViewTransformConfig)
@@ -263,6 +283,7 @@ class CaR1Config:
             raise ValueError(f"config schema {self.schema} is not {SCHEMA}, the one this car1 reads")
         if self.mode not in MODES:
             raise ValueError(f"unknown mode {self.mode!r}; choose one of {', '.join(MODES)}")
+        _check_choice("task", self.task, TASKS)
 
     @property
     def uses_camera(self) -> bool:
@@ -271,6 +292,14 @@ class CaR1Config:
     @property
     def uses_radar(self) -> bool:
         return self.mode in ("fusion", "radar")
+
+    @property
+    def predicts_vehicles(self) -> bool:
+        return self.task in ("vehicle", "multitask")
+
+    @property
+    def predicts_map(self) -> bool:
+        return self.task in ("map", "multitask")
 
 
 # --------------------------------------------------------------------------- presets (data)
@@ -383,6 +412,9 @@ def config_from_dict(data: dict[str, Any]) -> CaR1Config:
         return _merge(preset("full_v1"), data)
     data = copy.deepcopy(data)
     for block, before in VALUES_BEFORE_THE_FIELD.items():
+        if not isinstance(before, dict):  # a top-level field
+            data.setdefault(block, before)
+            continue
         saved = data.setdefault(block, {})
         for name, value in before.items():
             saved.setdefault(name, value)

@@ -10,7 +10,7 @@ import math
 import numpy as np
 import torch
 
-from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, IMAGE_HEIGHT, IMAGE_WIDTH, make_transform
+from car1_data.conventions import CAMERA_ORDER, GRID_200, GRID_256, IMAGE_HEIGHT, IMAGE_WIDTH, MAP_CLASSES, make_transform
 
 CAMERA_YAW_DEG = {
     "CAM_FRONT_LEFT": 55.0,
@@ -42,8 +42,11 @@ def synthetic_batch(
     points_per_sample: int | list[int] = 200,
     feature_channels: int = 42,
     seed: int = 0,
+    map_layers: bool = False,
 ) -> dict:
-    """Random images, the nuScenes-like rig, random radar points within 60 m, random targets."""
+    """Random images, the nuScenes-like rig, random radar points within 60 m, random targets;
+    ``map_layers``: also map_200 / map_256 (B, 6, n, n) uint8 0/1, each class with its own
+    share of positive cells (drawn after everything else: the other keys do not change)."""
     gen = torch.Generator().manual_seed(seed)
     h, w = image_size
     counts = [points_per_sample] * batch_size if isinstance(points_per_sample, int) else list(points_per_sample)
@@ -57,7 +60,7 @@ def synthetic_batch(
     radius = 60.0 * torch.rand(total, generator=gen).sqrt()
     angle = 2 * math.pi * torch.rand(total, generator=gen)
     points = torch.stack([radius * angle.cos(), radius * angle.sin(), 0.5 + 0.2 * torch.randn(total, generator=gen)], 1)
-    return {
+    batch = {
         "images": torch.randn(batch_size, n_cam, 3, h, w, generator=gen),
         "intrinsics": k.expand(batch_size, n_cam, 3, 3).clone(),
         "image_transform": a.expand(batch_size, n_cam, 3, 3).clone(),
@@ -71,3 +74,13 @@ def synthetic_batch(
         "valid_256": (torch.rand(batch_size, 1, GRID_256.size, GRID_256.size, generator=gen) > 0.05).float(),
         "token": [f"synthetic-{seed}-{i}" for i in range(batch_size)],
     }
+    if map_layers:
+        share = torch.tensor(MAP_CLASS_SHARES).view(1, -1, 1, 1)
+        for grid in (GRID_200, GRID_256):
+            draws = torch.rand(batch_size, len(MAP_CLASSES), grid.size, grid.size, generator=gen)
+            batch[f"map_{grid.name}"] = (draws < share).to(torch.uint8)
+    return batch
+
+
+# positive share of each map class in synthetic map layers (MAP_CLASSES order)
+MAP_CLASS_SHARES: tuple[float, ...] = (0.4, 0.05, 0.1, 0.02, 0.05, 0.08)

@@ -9,6 +9,14 @@ Variants (of the labels in the batch, whichever label protocol made them: car1_d
 Distance bands are square bands on the 200 grid (max(|x|, |y|) of the cell centre, metres):
 0-20, 20-35, 35-50, as BEVCar. Conditions come from the scene description: night, rain, and
 day = neither.
+
+Map layers (``MapIoU``), as BEVFusion's ``evaluate_map``: per class, true positives, false
+positives and false negatives summed over the split at each threshold of ``MAP_THRESHOLDS``
+(a cell is predicted where its probability >= the threshold), IoU = tp / (tp + fp + fn + 1e-7);
+``mIoU@0.5`` = the mean over classes at 0.5 (the CaR1 authors' per-class
+``BinaryJaccardIndex(threshold=0.5)``), ``mIoU@max`` = the mean over classes of each class's
+best threshold, chosen on the evaluated split itself (BEVFusion's headline ``map/mean/iou@max``:
+an optimistic figure, as the threshold is fitted to the data it scores). Every cell counts.
 """
 from __future__ import annotations
 
@@ -17,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from car1_data.conventions import GRID_200
+from car1_data.conventions import GRID_200, MAP_CLASSES
 
 DISTANCE_BANDS: tuple[tuple[float, float], ...] = ((0.0, 20.0), (20.0, 35.0), (35.0, 50.0))
 CONDITIONS: tuple[str, ...] = ("day", "night", "rain")
@@ -176,3 +184,89 @@ def trivial_iou(target_200: np.ndarray, valid_200: np.ndarray, prediction: np.nd
     t, v = target_200.astype(bool), valid_200.astype(bool)
     union = ((pred | t) & v).sum()
     return 100.0 * float((pred & t & v).sum()) / float(union) if union else float("nan")
+
+
+# BEVFusion's evaluate_map thresholds: 0.35, 0.40, ..., 0.65 (float32, as its torch.tensor)
+MAP_THRESHOLDS: tuple[float, ...] = tuple(round(0.35 + 0.05 * k, 2) for k in range(7))
+MAP_IOU_EPS = 1e-7  # BEVFusion's: an empty class scores 0, not nan
+MAP_REGIONS: tuple[str, ...] = ("all",) + tuple(band_name(lo, hi) for lo, hi in DISTANCE_BANDS)
+
+
+def map_ious(tp: np.ndarray, fp: np.ndarray, fn: np.ndarray) -> np.ndarray:
+    """IoU (fraction) of summed counts, BEVFusion's formula."""
+    return tp / (tp + fp + fn + MAP_IOU_EPS)
+
+
+@dataclass
+class MapIoU:
+    """Map-layer IoU per class and threshold, summed over a split, on the whole grid and per
+    distance band (module doc). Counts live on the logits' device (int64, no host read per
+    batch) until :meth:`counts`; ranks add them with one all-reduce (:meth:`merge_counts`)."""
+
+    classes: tuple[str, ...] = MAP_CLASSES
+    thresholds: tuple[float, ...] = MAP_THRESHOLDS
+    # (3, regions, classes, thresholds): tp, fp, fn; regions = MAP_REGIONS
+    _counts: torch.Tensor | None = None
+    _regions: torch.Tensor | None = None
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (3, len(MAP_REGIONS), len(self.classes), len(self.thresholds))
+
+    def _ready(self, device: torch.device) -> None:
+        if self._counts is None:
+            self._counts = torch.zeros(self.shape, dtype=torch.int64, device=device)
+        if self._regions is None or self._regions.device != device:
+            bands = distance_band_masks(device)
+            whole = torch.ones(GRID_200.shape, dtype=torch.bool, device=device)
+            self._regions = torch.stack([whole, *bands.values()]).flatten(1).float()  # (R, H*W)
+            self._counts = self._counts.to(device)
+
+    def update(self, map_logits: torch.Tensor, map_200: torch.Tensor) -> None:
+        """map_logits (B, C, 200, 200) logits, map_200 (B, C, 200, 200) 0/1."""
+        self._ready(map_logits.device)
+        prob = torch.sigmoid(map_logits.float()).flatten(2)  # (B, C, HW)
+        target = (map_200 > 0.5).flatten(2)
+        levels = torch.tensor(self.thresholds, dtype=torch.float32, device=prob.device).view(1, 1, -1, 1)
+        pred = prob.unsqueeze(2) >= levels  # (B, C, T, HW)
+        hit = pred & target.unsqueeze(2)
+        # per region: cell counts as float32 matrix products (exact below 2**24 cells)
+        tp = (hit.float() @ self._regions.T).sum(0)  # (C, T, R)
+        predicted = (pred.float() @ self._regions.T).sum(0)
+        positive = (target.float() @ self._regions.T).sum(0).unsqueeze(1)  # (C, 1, R)
+        counts = torch.stack([tp, predicted - tp, positive - tp]).round().to(torch.int64)  # (3, C, T, R)
+        self._counts += counts.permute(0, 3, 1, 2)
+
+    def counts(self) -> np.ndarray:
+        """(3, regions, classes, thresholds) int64: tp, fp, fn."""
+        return np.zeros(self.shape, dtype=np.int64) if self._counts is None else self._counts.cpu().numpy()
+
+    def merge_counts(self, other: np.ndarray) -> None:
+        """Add counts from elsewhere (other ranks): an array like :meth:`counts`'."""
+        self._ready(self._counts.device if self._counts is not None else torch.device("cpu"))
+        self._counts += torch.as_tensor(np.asarray(other, dtype=np.int64), device=self._counts.device)
+
+    def results(self) -> dict:
+        """Percentages: ``map_iou[class][threshold]``, ``mIoU@0.5``, ``mIoU@max`` with each class's
+        chosen threshold (``map_best_threshold``), ``map_iou_by_distance[band]`` (each class at 0.5
+        and at its split-wide chosen threshold, and both means), ``map_thresholds``."""
+        tp, fp, fn = self.counts().astype(np.float64)
+        iou = 100.0 * map_ious(tp, fp, fn)  # (R, C, T)
+        names = [f"{t:.2f}" for t in self.thresholds]
+        at_half = names.index("0.50")
+        best = iou[0].argmax(axis=1)  # per class, on the whole grid of this split
+        classes = range(len(self.classes))
+        by_distance = {}
+        for r, region in enumerate(MAP_REGIONS[1:], start=1):
+            half = {name: float(iou[r, c, at_half]) for c, name in enumerate(self.classes)}
+            chosen = {name: float(iou[r, c, best[c]]) for c, name in enumerate(self.classes)}
+            by_distance[region] = {"iou@0.5": half, "iou@max": chosen, "mIoU@0.5": float(np.mean(list(half.values()))),
+                                   "mIoU@max": float(np.mean(list(chosen.values())))}
+        return {
+            "map_iou": {name: dict(zip(names, map(float, iou[0, c]))) for c, name in enumerate(self.classes)},
+            "mIoU@0.5": float(iou[0, :, at_half].mean()),
+            "mIoU@max": float(np.mean([iou[0, c, best[c]] for c in classes])),
+            "map_best_threshold": {name: self.thresholds[best[c]] for c, name in enumerate(self.classes)},
+            "map_iou_by_distance": by_distance,
+            "map_thresholds": list(self.thresholds),
+        }
