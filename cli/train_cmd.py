@@ -20,6 +20,9 @@ def train_command(
     out: Path = typer.Option(..., "--out", help="Run folder: checkpoints, metrics.jsonl, curves.png."),
     preset: str = typer.Option("full", "--preset", help="Model preset: full (the CaR1 authors' network), tiny (the same blocks, small), full_v1 or tiny_v1 (car1's previous network)."),
     mode: str = typer.Option("fusion", "--mode", help="fusion, camera or radar."),
+    task: str = typer.Option("vehicle", "--task", help="vehicle (vehicle segmentation, as before this option), map (the six map layers of BEVFusion's benchmark: a map head and aux map head) or multitask (both; the losses added). A map task needs a store with the map layers (car1 prepare --map on). best.pt: by val vehicle IoU (vehicle, multitask) or map mIoU@0.5 (map)."),
+    map_labels: str = typer.Option(None, "--map-labels", help="Map tasks: the map layers' protocol, bevfusion (default for a new run: the devkit's get_map_mask, every published map mIoU's) or exact (cell centres in the polygons, within 0.5 m of a divider); docs/conventions.md. A resumed run keeps its own."),
+    map_loss: str = typer.Option(None, "--map-loss", help="Map tasks: bce (default for a new run: the CaR1 authors' per-class BCE averaged) or focal (BEVFusion's per-class sigmoid focal loss, gamma 2, no alpha, summed over the classes); either + 0.4 x the aux map head's. A resumed run keeps its own."),
     image_weights: str = typer.Option("auto", "--image-weights", help="Image backbone weights: auto (full: timm's ImageNet efficientvit_l2.r384_in1k from the Hugging Face cache, downloaded when online; tiny: random init, as no pretrained tiny backbone exists), none (random init), timm or timm:TAG (timm's pretrained weights), or a local weight file."),
     epochs: int = typer.Option(40, "--epochs", help="Epochs."),
     batch_size: int = typer.Option(2, "--batch-size", help="Samples per process per micro-batch."),
@@ -63,7 +66,9 @@ def train_command(
     run continues from its last checkpoint when the same command runs again."""
     from cli.common import fail
 
-    for name, value, allowed in (("--mode", mode, ("fusion", "camera", "radar")), ("--preset", preset, ("full", "tiny", "full_v1", "tiny_v1")),
+    for name, value, allowed in (("--mode", mode, ("fusion", "camera", "radar")), ("--task", task, ("vehicle", "map", "multitask")),
+                                 ("--map-labels", map_labels or "bevfusion", ("bevfusion", "exact")),
+                                 ("--map-loss", map_loss or "bce", ("bce", "focal")), ("--preset", preset, ("full", "tiny", "full_v1", "tiny_v1")),
                                  ("--amp", amp, ("auto", "bf16", "off")), ("--resume", resume, ("auto", "never", "require")),
                                  ("--image-warp", image_warp, ("auto", "cpu", "device")), ("--loader", loader, ("process", "thread")),
                                  ("--radar-filter", radar_filter, ("devkit", "none")), ("--sync-bn", sync_bn, ("bev", "all", "none"))):
@@ -78,7 +83,7 @@ def train_command(
     from car1_model.training.train import NonFiniteTrainingError, TrainConfig, train
 
     config = TrainConfig(
-        cache=str(cache), out=str(out), preset=preset, mode=mode, image_weights=image_weights, epochs=epochs,
+        cache=str(cache), out=str(out), preset=preset, mode=mode, task=task, map_labels=map_labels, map_loss=map_loss, image_weights=image_weights, epochs=epochs,
         batch_size=batch_size, effective_batch=effective_batch, lr=lr, weight_decay=weight_decay,
         warmup_epochs=warmup_epochs, grad_clip=grad_clip, workers=workers, seed=seed, train_split=train_split,
         val_split=val_split, radar_filter=radar_filter, label_protocol=labels, modality_dropout=modality_dropout, sweep_dropout=sweep_dropout, bev_flip=bev_flip, resume=resume, max_steps=max_steps, limit_train=limit_train,
@@ -98,7 +103,8 @@ def train_command(
             raise
         raise failure from None
     if int(os.environ.get("RANK", "0")) == 0:
-        print(f"done: {result['step']} steps, best val vehicle IoU {result['best_iou']:.2f}, run folder {result['out']}")
+        best = "vehicle IoU" if result["best_by"] == "vehicle" else f"map {result['best_by']}"
+        print(f"done: {result['step']} steps, best val {best} {result['best_iou']:.2f}, run folder {result['out']}")
 
 
 LAUNCHER_OPTIONS = ("--nproc-per-node", "--max-restarts", "--nnodes", "--rdzv-endpoint", "--rdzv-id")
@@ -164,9 +170,12 @@ def eval_command(
     severities: str = typer.Option("1,2,3", "--severities", help="Severities of --corruptions, among 1,2,3."),
     radar_sweeps: int = typer.Option(None, "--radar-sweeps", help="Evaluate on each radar's newest K sweeps only (K at most the store's --radar-sweeps): what the model does with less radar history. Every eval also reports IoU by the history each sample has (1, 2-6, 7 sweeps)."),
     skip_scene_start: int = typer.Option(0, "--skip-scene-start", help="Leave out the first N samples of every scene; 2 evaluates the samples the CaR1 authors' loader evaluates (docs/reproduce.md)."),
+    map_labels: str = typer.Option(None, "--map-labels", help="A checkpoint with map heads (car1 train --task map or multitask): the map layers' protocol to score against, bevfusion or exact (default: the run's own --map-labels)."),
 ) -> None:
     """Vehicle IoU (summed over the split, threshold 0.5, batch size 1) under every label protocol, by
-    distance, condition and radar history, and at thresholds 0.40 / 0.45 / 0.50; --timing: forward ms per sample and FPS."""
+    distance, condition and radar history, and at thresholds 0.40 / 0.45 / 0.50; --timing: forward ms per sample and FPS.
+    A checkpoint with map heads: map IoU per class at 0.35..0.65, mIoU@0.5 and mIoU@max (each class at its best
+    threshold chosen on this split: BEVFusion's headline), by distance band, and a gallery of the layers."""
     from car1_data.files import check_writable
     from car1_data.training.corruptions import parse_corruptions, parse_severities
     from car1_model.training.evaluate import evaluate, format_table, save_results
@@ -183,9 +192,10 @@ def eval_command(
     results = evaluate(checkpoint, cache, drop=drop, workers=workers, limit=limit, device=device,
                        expect_preset=preset, gallery=gallery, timing=timing, timing_samples=timing_samples,
                        timing_warmup=timing_warmup, label_protocol=labels, skip_scene_start=skip_scene_start,
-                       corruptions=suite, severities=levels, radar_sweeps=radar_sweeps)
+                       corruptions=suite, severities=levels, radar_sweeps=radar_sweeps, map_labels=map_labels)
     save_results(results, out)
     print(format_table(results))
     if suite:
         print(format_robustness(results))
-    print(f"results: {out}\ngallery: {results.get('gallery')}")
+    print(f"results: {out}\ngallery: {results.get('gallery')}"
+          + (f"\nmap gallery: {results['map_gallery']}" if "map_gallery" in results else ""))

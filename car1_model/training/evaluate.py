@@ -9,6 +9,12 @@ IoU at thresholds 0.40 / 0.45 / 0.50 (GaussianCaR reports the best of them), and
 ``timing`` the forward time per sample as the field reports FPS; by radar history (1, 2-6, 7
 sweeps: car1_data.training.radar_history), and with ``radar_sweeps`` K on each radar's newest K
 sweeps only.
+
+A checkpoint with map heads (``car1 train --task map | multitask``) also scores the map layers
+(metrics.MapIoU: per class at thresholds 0.35..0.65 summed over the split, ``mIoU@0.5`` and
+BEVFusion's ``mIoU@max`` with each class's threshold chosen on this split, by distance band) on
+its training map labels unless ``map_labels`` says otherwise, and draws them into a gallery
+(``*_map.png``); a map-only checkpoint has no vehicle figures.
 """
 from __future__ import annotations
 
@@ -32,7 +38,9 @@ from car1_data.training import radar_history
 
 from car1_model.network.car1 import CaR1
 from .checkpoints import load_checkpoint
-from .metrics import IoUCounter, ProtocolIoU, ThresholdIoU, VehicleIoU, condition_of
+from car1_data.conventions import MAP_CLASSES
+
+from .metrics import IoUCounter, MapIoU, ProtocolIoU, ThresholdIoU, VehicleIoU, condition_of
 from .robustness import run_suite, score_loader, write_robustness_gallery
 from .train import build_loader, check_store_grids, to_device, use_fast_cuda_kernels
 
@@ -120,7 +128,7 @@ def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = 
              radar_filter: str | None = None, timing: bool = False, timing_samples: int = 50,
              timing_warmup: int = 10, label_protocol: str | None = None, skip_scene_start: int = 0,
              corruptions: tuple[str, ...] = (), severities: tuple[int, ...] = (1, 2, 3),
-             radar_sweeps: int | None = None) -> dict[str, Any]:
+             radar_sweeps: int | None = None, map_labels: str | None = None) -> dict[str, Any]:
     """IoU of ``checkpoint`` over ``store_path`` (see the module doc); ``timing``: also
     :func:`time_forward` on the store's first samples. ``label_protocol``: the protocol of
     ``iou`` (its bands and conditions), None: the run's own (exact for a checkpoint from before
@@ -128,7 +136,8 @@ def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = 
     ``skip_scene_start``: leave out the first N samples of every scene (the authors' loader: 2).
     ``corruptions`` (car1_data.training.corruptions names): also the robustness suite at
     ``severities`` (car1_model.training.robustness), its gallery next to ``gallery``.
-    ``radar_sweeps``: each radar's newest K sweeps only (K <= the store's sweeps)."""
+    ``radar_sweeps``: each radar's newest K sweeps only (K <= the store's sweeps).
+    ``map_labels``: the map layers' protocol for a checkpoint with map heads (None: its run's)."""
     if timing and (timing_samples < 1 or timing_warmup < 0):
         raise Car1InputError(f"--timing-samples {timing_samples} / --timing-warmup {timing_warmup}: at least 1 / 0")
     if label_protocol is not None and label_protocol not in LABEL_PROTOCOLS:
@@ -140,6 +149,10 @@ def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = 
     radar_sweeps = radar_history.check_radar_sweeps(radar_sweeps, store_path)
     positions = positions_after_scene_start(store_path, skip_scene_start) if skip_scene_start else None
     model, data = load_checkpoint_checked(checkpoint, expect_preset)
+    vehicles = model.cfg.predicts_vehicles
+    map_protocol = checkpoint_map_labels(model, data, map_labels)
+    if corruptions and not vehicles:
+        raise Car1InputError("--corruptions scores vehicle IoU; this checkpoint has map heads only (task map)")
     protocol = protocol_by_name(label_protocol or data.get("train_config", {}).get("label_protocol") or "exact")
     dev = torch.device("cuda" if (device == "auto" and torch.cuda.is_available()) else ("cpu" if device == "auto" else device))
     model.to(dev).eval()
@@ -151,7 +164,7 @@ def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = 
                           radar_filter=filter_name, input_scale=input_scale, limit=limit,
                           warp_on_device=dev.type == "cuda", label_protocol=protocol.name, sample_indices=positions,
                           radar_sweeps=radar_sweeps)
-    loader = build_loader(store_path, extra_label_protocols=LABEL_PROTOCOLS, **loader_options)
+    loader = build_loader(store_path, extra_label_protocols=LABEL_PROTOCOLS, map_protocol=map_protocol, **loader_options)
     final_size = loader.dataset.image_aug.final_size
     conditions = sample_conditions(store_path)
     histories = radar_history.sample_histories(store_path, radar_sweeps)
@@ -159,6 +172,8 @@ def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = 
     by_history = {name: IoUCounter() for name in radar_history.history_bins(held)}
     history_samples = dict.fromkeys(by_history, 0)
     metric = VehicleIoU()
+    map_metric = MapIoU() if map_protocol else None
+    shown_map: list[dict[str, Any]] = []
     by_threshold = ThresholdIoU()
     by_protocol = ProtocolIoU(LABEL_PROTOCOLS)
     timing_batches: list[dict[str, Any]] = []
@@ -171,6 +186,14 @@ def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = 
             batch = to_device(batch, dev, final_size)
             with torch.autocast(dev.type, dtype=amp, enabled=amp is not None):
                 out = model(batch, modality=modality)
+            if timing and len(timing_batches) < min(timing_samples, TIMING_BATCHES_KEPT):
+                timing_batches.append(batch)
+            if map_metric is not None:
+                map_metric.update(out["map_logits"], batch["map_200"])
+                if k in picks:
+                    shown_map.append(map_gallery_item(out, batch, histories, picks.index(k)))
+            if not vehicles:
+                continue
             metric.update(out["logits_200"], batch["target_200"], batch["valid_200"],
                           [conditions[t] for t in batch["token"]])
             by_threshold.update(out["logits_200"], batch["target_200"], batch["valid_200"])
@@ -180,8 +203,6 @@ def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = 
                 by_history[name].add(torch.sigmoid(out["logits_200"][b, 0].float()) > metric.threshold,
                                      batch["target_200"][b, 0] > 0.5, batch["valid_200"][b, 0] > 0.5)
                 history_samples[name] += 1
-            if timing and len(timing_batches) < min(timing_samples, TIMING_BATCHES_KEPT):
-                timing_batches.append(batch)
             if k in picks:
                 shown.append({"sweeps": histories[batch["token"][0]], "pick": picks.index(k),
                               "prob": torch.sigmoid(out["logits_200"][0, 0].float()).cpu().numpy(),
@@ -194,25 +215,38 @@ def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = 
         "drop": drop,
         "preset": data.get("train_config", {}).get("preset"),
         "mode": model.cfg.mode,
-        "threshold": metric.threshold,
-        "label_protocol": protocol.name,
-        "label_variant": protocol.train_variant,
+        "task": model.cfg.task,
         "skip_scene_start": skip_scene_start,
         "radar_sweeps": radar_sweeps or held,
-        "iou": metric.results(),
-        "iou_protocols": by_protocol.results(),
-        "iou_at_threshold": by_threshold.results(),
-        "iou_by_radar_history": {name: 100.0 * c.iou for name, c in by_history.items()},
-        "samples_by_radar_history": history_samples,
-        "radar_history": radar_history.HISTORY_DEFINITION,
-        "counts": {k: {"intersection": i, "union": u} for k, (i, u) in metric.counts().items()},
     }
+    title = f"{results['preset']}/{results['mode']}" + (f", {drop} dropped" if drop else "")
+    title += f", newest {radar_sweeps} radar sweeps" if radar_sweeps else ""
+    if map_metric is not None:
+        results.update(map_labels=map_protocol, map_classes=list(MAP_CLASSES), **map_metric.results(),
+                       map_counts=map_counts(map_metric))
+        if gallery and shown_map:
+            path = Path(gallery).with_name(Path(gallery).stem + "_map.png")
+            write_map_gallery(sorted(shown_map, key=lambda item: item["pick"]), path,
+                              title=f"{title}, {map_protocol} map labels")
+            results["map_gallery"] = str(path)
+    if vehicles:
+        results.update({
+            "threshold": metric.threshold,
+            "label_protocol": protocol.name,
+            "label_variant": protocol.train_variant,
+            "iou": metric.results(),
+            "iou_protocols": by_protocol.results(),
+            "iou_at_threshold": by_threshold.results(),
+            "iou_by_radar_history": {name: 100.0 * c.iou for name, c in by_history.items()},
+            "samples_by_radar_history": history_samples,
+            "radar_history": radar_history.HISTORY_DEFINITION,
+            "counts": {k: {"intersection": i, "union": u} for k, (i, u) in metric.counts().items()},
+        })
     if timing:
         results["timing"] = time_forward(model, timing_batches, dev, amp, modality, timing_samples, timing_warmup)
     if gallery and shown:
         shown.sort(key=lambda item: item["pick"])
-        title = f"{results['preset']}/{results['mode']}" + (f", {drop} dropped" if drop else "")
-        write_gallery(shown, Path(gallery), title=title + (f", newest {radar_sweeps} radar sweeps" if radar_sweeps else ""))
+        write_gallery(shown, Path(gallery), title=title)
         results["gallery"] = str(gallery)
     if corruptions:
         shown_at = set(picks)
@@ -235,6 +269,77 @@ def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = 
 
 
 TIMING_BATCHES_KEPT = 8  # device-resident samples the timing loop cycles through
+
+
+def checkpoint_map_labels(model: CaR1, data: dict[str, Any], asked: str | None) -> str | None:
+    """The map layers' protocol to score: ``asked`` (--map-labels), else the run's own; None for
+    a checkpoint without map heads (which refuses --map-labels)."""
+    from .train import MAP_LABEL_PROTOCOLS
+
+    if asked is not None and asked not in MAP_LABEL_PROTOCOLS:
+        raise Car1InputError(f"--map-labels {asked}: choose one of {', '.join(MAP_LABEL_PROTOCOLS)}")
+    if not model.cfg.predicts_map:
+        if asked is not None:
+            raise Car1InputError(f"--map-labels {asked}: this checkpoint has no map heads (task {model.cfg.task}); "
+                                 "train one with --task map or multitask")
+        return None
+    return asked or data.get("train_config", {}).get("map_labels") or "bevfusion"
+
+
+def map_counts(metric: MapIoU) -> dict[str, dict[str, dict[str, int]]]:
+    """The whole grid's summed counts: class -> threshold -> {tp, fp, fn} (cells)."""
+    counts = metric.counts()[:, 0]  # (3, classes, thresholds)
+    return {name: {f"{t:.2f}": dict(zip(("tp", "fp", "fn"), map(int, counts[:, c, k])))
+                   for k, t in enumerate(metric.thresholds)} for c, name in enumerate(metric.classes)}
+
+
+def map_gallery_item(out: dict[str, torch.Tensor], batch: dict[str, Any], histories: dict[str, int], pick: int) -> dict[str, Any]:
+    """The first sample of a batch for the map gallery: its true and predicted (at 0.5) layers."""
+    token = batch["token"][0]
+    return {"pick": pick, "token": token, "sweeps": histories[token], "target": batch["map_200"][0].cpu().numpy() > 0,
+            "predicted": (torch.sigmoid(out["map_logits"][0].float()) >= 0.5).cpu().numpy()}
+
+
+# the map gallery's colour per class (MAP_CLASSES order), painted in this order: later ones on top
+MAP_COLOURS: tuple[tuple[float, float, float], ...] = (
+    (0.80, 0.80, 0.80), (1.00, 0.55, 0.10), (0.30, 0.75, 0.30), (0.85, 0.10, 0.10), (0.55, 0.35, 0.75), (0.10, 0.35, 0.95))
+
+
+def composite_layers(layers: np.ndarray) -> np.ndarray:
+    """(C, H, W) bool layers -> (H, W, 3) RGB on white, each class in its MAP_COLOURS colour."""
+    image = np.ones((*layers.shape[1:], 3))
+    for layer, colour in zip(layers, MAP_COLOURS):
+        image[layer] = colour
+    return image
+
+
+def write_map_gallery(items: list[dict[str, Any]], path: Path, title: str) -> None:
+    """A row per sample: the true map layers beside the predicted ones (probability >= 0.5),
+    classes composited in colours; forward up, left to the left (as write_gallery)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
+
+    extent = (GRID_200.y_range[0], GRID_200.y_range[1], GRID_200.x_range[0], GRID_200.x_range[1])
+    fig, axes = plt.subplots(len(items), 2, figsize=(6.4, 3.2 * len(items) + 0.8), squeeze=False)
+    for row, item in enumerate(items):
+        for col, (key, what) in enumerate((("target", "true"), ("predicted", "predicted at 0.5"))):
+            ax = axes[row, col]
+            ax.imshow(composite_layers(item[key]), origin="lower", extent=extent)
+            ax.invert_xaxis()
+            ax.plot(0, 0, marker="^", color="black", markersize=5)
+            ax.set_title(f"{item['token'][:8]}: {what}", fontsize=8)
+            ax.set_xlabel("y (m, left)", fontsize=7)
+            ax.set_ylabel("x (m, forward)", fontsize=7)
+    fig.legend(handles=[Patch(color=c, label=n) for n, c in zip(MAP_CLASSES, MAP_COLOURS)], loc="lower center",
+               ncol=3, fontsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout(rect=(0, 0.06, 1, 1))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_figure_atomically(fig, path, dpi=90)
+    plt.close(fig)
 
 
 def gallery_picks(histories: list[int], count: int) -> list[int]:
@@ -323,7 +428,37 @@ def write_gallery(items: list[dict[str, Any]], path: Path, title: str) -> None:
 VARIANT_WORDS = {"vis40": "visibility >= 2, token-1 cells ignored", "all": "all visibilities, nothing ignored"}
 
 
+def format_map_table(results: dict[str, Any]) -> str:
+    """The map layers' IoU per class: at 0.5 and at the class's best threshold (chosen on this
+    split), the means, and at 0.5 by distance band."""
+    iou, best, bands = results["map_iou"], results["map_best_threshold"], results["map_iou_by_distance"]
+    header = (f"map IoU (%) on {results['samples']} samples of {results['store']}, {results['map_labels']} map labels"
+              + (f" ({results['drop']} dropped)" if results.get("drop") else ""))
+    width = max(len("mean (mIoU)"), *(len(name) for name in iou))
+    lines = [header, "-" * len(header),
+             f"{'class':<{width}}  {'@0.50':>6}  {'@max':>6}  {'at':>4}  " + "  ".join(f"{b:>7}" for b in bands)]
+
+    def cell(value: float) -> str:
+        return f"{value:6.2f}" if value == value else "   n/a"
+
+    for name, by_threshold in iou.items():
+        lines.append(f"{name:<{width}}  {cell(by_threshold['0.50'])}  {cell(by_threshold[f'{best[name]:.2f}'])}  "
+                     f"{best[name]:4.2f}  " + "  ".join(f" {cell(b['iou@0.5'][name])}" for b in bands.values()))
+    lines.append(f"{'mean (mIoU)':<{width}}  {cell(results['mIoU@0.5'])}  {cell(results['mIoU@max'])}        "
+                 + "  ".join(f" {cell(b['mIoU@0.5'])}" for b in bands.values()))
+    lines.append("@0.50: probability >= 0.5 (the CaR1 authors' metric); @max: each class at its best threshold of "
+                 + ", ".join(f"{t:.2f}" for t in results["map_thresholds"])
+                 + " chosen on this split itself (BEVFusion's headline, optimistic); bands at 0.5 (distance = max(|x|, |y|))")
+    return "\n".join(lines)
+
+
 def format_table(results: dict[str, Any]) -> str:
+    """The vehicle table, and the map table below it for a checkpoint with map heads."""
+    tables = [format_vehicle_table(results)] if "iou" in results else []
+    return "\n\n".join(tables + ([format_map_table(results)] if "map_iou" in results else []))
+
+
+def format_vehicle_table(results: dict[str, Any]) -> str:
     iou = results["iou"]
     protocol, variant = results.get("label_protocol", "exact"), results.get("label_variant", "vis40")
     rows = [(f"vehicle ({protocol} labels, {VARIANT_WORDS[variant]})", iou.get("vehicle")),

@@ -2,7 +2,7 @@
 resume it, atomic checkpoints, and its logs (metrics.jsonl, optional TensorBoard events).
 
 A run folder holds ``config.json``, ``last.pt`` (saved every ``--checkpoint-every`` minutes and
-at each epoch end), ``best.pt`` (best val IoU), ``metrics.jsonl`` (one row per optimiser step,
+at each epoch end), ``best.pt`` (best val vehicle IoU; map mIoU@0.5 for --task map), ``metrics.jsonl`` (one row per optimiser step,
 validation, skipped step and resume), ``curves.png`` and, with tensorboard installed,
 ``tensorboard/``. Only rank 0 writes.
 """
@@ -35,15 +35,17 @@ from .checkpoints import plain_checkpoint, read_checkpoint
 RUN_SETTINGS: tuple[str, ...] = (
     "preset", "mode", "image_weights", "train_split", "limit_train", "radar_filter", "input_scale", "seed",
     "epochs", "effective_batch", "lr", "weight_decay", "warmup_epochs", "grad_clip", "amp", "sync_bn", "label_protocol",
-    "bev_flip", "modality_dropout", "sweep_dropout",
+    "bev_flip", "modality_dropout", "sweep_dropout", "task", "map_labels", "map_loss",
 )
-# The value a run setting had before car1 had the option: a run folder from then was trained so.
+# The value a run setting had before car1 had the option: a run folder from then was trained so
+# (vehicles only: no map labels, no map loss).
 VALUES_BEFORE_THE_OPTION: dict[str, Any] = {"label_protocol": "exact", "bev_flip": True, "modality_dropout": 0.0,
-                                            "sweep_dropout": 0.0}
+                                            "sweep_dropout": 0.0, "task": "vehicle", "map_labels": None, "map_loss": None}
 # What every run of this car1 trains with and no option changes yet, recorded beside the settings
-# so that config.json says it: vehicle segmentation. An option that varies one joins RUN_SETTINGS
-# (its value then replaces this one) and takes this value into VALUES_BEFORE_THE_OPTION.
-RECIPE_CONSTANTS: dict[str, Any] = {"task": "vehicle"}
+# so that config.json says it (none today: the task, the last one, became --task). An option that
+# varies one joins RUN_SETTINGS (its value then replaces this one) and takes this value into
+# VALUES_BEFORE_THE_OPTION.
+RECIPE_CONSTANTS: dict[str, Any] = {}
 CHECKPOINT_FORMAT = 2  # 2: sample position, run identity, metrics row count, skipped-step counters
 
 

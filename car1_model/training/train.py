@@ -6,6 +6,9 @@ Several GPUs:        torchrun --nproc-per-node 2 -m cli train --cache CACHE --ou
 
 CACHE holds <train_split>.zarr and <val_split>.zarr from ``car1 prepare``. RUN receives
 last.pt / best.pt checkpoints, metrics.jsonl, curves.png and config.json — from rank 0 only.
+``--task map`` / ``multitask`` add the map layers' heads and loss (the store must hold the map
+layers: car1 prepare --map on); best.pt keeps the best val vehicle IoU (vehicle, multitask) or
+map mIoU@0.5 (map).
 """
 from __future__ import annotations
 
@@ -35,12 +38,12 @@ from car1_data.store.layout import readable_store_attrs
 from car1_data.training.radar_history import check_sweep_dropout
 
 from car1_model.network.car1 import CaR1, count_parameters
-from car1_model.network.config import config_from_dict, config_to_dict, preset
+from car1_model.network.config import MAP_LOSSES, TASKS, config_from_dict, config_to_dict, preset
 from .distributed import agree_any, barrier, init_distributed, rank_device, seed_stochastic_layers
 from .profiling import CudaSyncCounter
 from car1_model.network.image_weights import resolve_image_weights
-from .losses import car1_loss
-from .metrics import VehicleIoU
+from .losses import task_loss
+from .metrics import MapIoU, VehicleIoU
 from .run_folder import (CHECKPOINT_FORMAT, MetricsLog, check_finite_state, checkpoint_to_resume, run_identity,
                          save_atomically, stored_setting)
 from .sync_batchnorm import SYNC_BN_SCOPES, convert_sync_batchnorm
@@ -49,7 +52,13 @@ from .sync_batchnorm import SYNC_BN_SCOPES, convert_sync_batchnorm
 DEFAULT_LABEL_PROTOCOL = "bevradar"  # the CaR1 authors' labels: the default reproduces their run
 # TrainConfig fields whose None means "follow the run": a resumed run's own value (a folder from
 # before the option: run_folder.VALUES_BEFORE_THE_OPTION), else this one, the authors' recipe.
-NEW_RUN_VALUES: dict[str, Any] = {"label_protocol": DEFAULT_LABEL_PROTOCOL, "bev_flip": False}
+NEW_RUN_VALUES: dict[str, Any] = {"label_protocol": DEFAULT_LABEL_PROTOCOL, "bev_flip": False,
+                                  "map_labels": "bevfusion", "map_loss": "bce"}
+MAP_LABEL_PROTOCOLS: tuple[str, ...] = ("bevfusion", "exact")  # Car1Dataset's map_protocol (docs/conventions.md)
+MAP_SETTINGS: tuple[str, ...] = ("map_labels", "map_loss")  # settings of the map tasks only (None for vehicle)
+# The validation figure best.pt keeps the best of, per task: multitask keeps vehicles' (the
+# benchmark CaR1 reports), with its map figures beside it in metrics.jsonl
+BEST_BY_TASK: dict[str, str] = {"vehicle": "vehicle", "map": "mIoU@0.5", "multitask": "vehicle"}
 
 
 @dataclass
@@ -58,6 +67,12 @@ class TrainConfig:
     out: str
     preset: str = "full"
     mode: str = "fusion"  # fusion | camera | radar
+    task: str = "vehicle"  # vehicle | map (the map layers) | multitask (both heads, the losses added)
+    # map tasks only (None for vehicle): the map labels' protocol (bevfusion: the devkit's
+    # get_map_mask, every published map mIoU's; exact) and loss (bce: the authors'; focal:
+    # BEVFusion's); None: bevfusion / bce for a new run, the folder's own for a resumed one
+    map_labels: str | None = None
+    map_loss: str | None = None
     image_weights: str = "auto"  # auto (the preset's timm ImageNet weights; tiny: random) | none | timm[:tag] | a file
     epochs: int = 40
     batch_size: int = 2  # per process
@@ -146,17 +161,20 @@ def build_loader(path: Path, *, augment: bool, batch_size: int, shuffle: bool, d
                  world_size: int = 1, warp_on_device: bool = False, worker_type: str = "process",
                  label_protocol: str = "exact", extra_label_protocols: tuple[str, ...] = (),
                  sample_indices: list[int] | None = None, modality_dropout: float = 0.0, corruption=None,
-                 radar_sweeps: int | None = None, sweep_dropout: float = 0.0, bev_aug: BevAugConfig = BevAugConfig()):
+                 radar_sweeps: int | None = None, sweep_dropout: float = 0.0, bev_aug: BevAugConfig = BevAugConfig(),
+                 map_protocol: str | None = None):
     """Dataset and loader over a store; ``limit`` keeps the first N valid samples (of
     ``sample_indices`` when given: positions among the store's valid samples). Images come as
     uint8 network inputs (the model normalises them on its device), or with ``warp_on_device``
     as the decoded stored images (``finish_images`` warps them there). Labels follow
     ``label_protocol`` (Car1Dataset); ``modality_dropout`` and ``corruption``: Car1Dataset's; ``radar_sweeps`` and
-    ``sweep_dropout`` limit the radar history (Car1Dataset); ``bev_aug`` is drawn from when ``augment``."""
+    ``sweep_dropout`` limit the radar history (Car1Dataset); ``bev_aug`` is drawn from when ``augment``;
+    ``map_protocol``: samples carry the map layers under it (map_200 / map_256; Car1Dataset)."""
     options = dict(augment=augment, image_aug=image_aug_for_input_scale(input_scale), bev_aug=bev_aug, radar_filter=radar_filter,
                    seed=seed, image_dtype="uint8", warp_images=not warp_on_device, label_protocol=label_protocol,
                    extra_label_protocols=extra_label_protocols, modality_dropout=modality_dropout,
-                   corruption=corruption, radar_sweeps=radar_sweeps, sweep_dropout=sweep_dropout)
+                   corruption=corruption, radar_sweeps=radar_sweeps, sweep_dropout=sweep_dropout,
+                   map_protocol=map_protocol)
     dataset = Car1Dataset(path, sample_indices=sample_indices, **options)
     if limit is not None and limit < len(dataset):
         kept = range(limit) if sample_indices is None else list(sample_indices)[:limit]
@@ -212,7 +230,7 @@ def plot_curves(metrics_path: Path, png_path: Path) -> None:
     steps = [r for r in rows if r["kind"] == "train"]
     vals = [r for r in rows if r["kind"] == "val"]
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
-    for part in ("total", "bce", "dice", "aux_bce"):
+    for part in ("total", "bce", "dice", "aux_bce", "map_bce", "map_focal", "map_aux"):
         xs = [r["step"] for r in steps if part in r]
         if xs:
             axes[0].plot(xs, [r[part] for r in steps if part in r], label=part)
@@ -220,9 +238,11 @@ def plot_curves(metrics_path: Path, png_path: Path) -> None:
     axes[0].legend()
     axes[1].plot([r["step"] for r in steps], [r["lr"] for r in steps])
     axes[1].set(xlabel="optimiser step", ylabel="learning rate", title="schedule")
-    if vals:
-        axes[2].plot([r["epoch"] for r in vals], [r["vehicle"] for r in vals], marker="o", label="vehicle IoU")
-        axes[2].legend()
+    for key, label in (("vehicle", "vehicle IoU"), ("mIoU@0.5", "map mIoU@0.5")):
+        shown = [r for r in vals if key in r]
+        if shown:
+            axes[2].plot([r["epoch"] for r in shown], [r[key] for r in shown], marker="o", label=label)
+            axes[2].legend()
     axes[2].set(xlabel="epoch", ylabel="IoU (%)", title="validation")
     fig.tight_layout()
     save_figure_atomically(fig, png_path, dpi=100)
@@ -232,7 +252,9 @@ def plot_curves(metrics_path: Path, png_path: Path) -> None:
 @torch.no_grad()
 def validate(model: torch.nn.Module, loader, device: torch.device, amp_dtype, distributed: bool,
              modality: str | None = None, progress: bool = False) -> dict[str, float]:
-    """IoU summed over the loader's samples (all ranks' sums added before dividing).
+    """IoU summed over the loader's samples (all ranks' sums added before dividing): vehicle IoU
+    (VehicleIoU's names) for a model with vehicle heads, map IoU (:func:`map_row`) for one with
+    map heads.
 
     Pass the bare module, not its DDP wrapper: DDP's forward broadcasts buffers, a collective
     that ranks with fewer validation samples (ShardSampler does not pad) would not all join.
@@ -244,20 +266,43 @@ def validate(model: torch.nn.Module, loader, device: torch.device, amp_dtype, di
         for buffer in model.buffers():
             dist.broadcast(buffer, 0)
     model.eval()
-    metric = VehicleIoU()
+    metric = VehicleIoU() if model.cfg.predicts_vehicles else None
+    map_metric = MapIoU() if model.cfg.predicts_map else None
     for batch in tqdm(loader, desc="val", unit="batch", disable=not progress, leave=False, dynamic_ncols=True):
         batch = to_device(batch, device, final_size)
         with torch.autocast(device.type, dtype=amp_dtype, enabled=amp_dtype is not None):
             out = model(batch, modality=modality) if modality else model(batch)
-        metric.update(out["logits_200"], batch["target_200"], batch["valid_200"])
+        if metric is not None:
+            metric.update(out["logits_200"], batch["target_200"], batch["valid_200"])
+        if map_metric is not None:
+            map_metric.update(out["map_logits"], batch["map_200"])
     if distributed:
+        metric, map_metric = all_ranks_counts(metric, map_metric, device)
+    model.train()
+    return {**(metric.results() if metric else {}), **(map_row(map_metric.results()) if map_metric else {})}
+
+
+def all_ranks_counts(metric: VehicleIoU | None, map_metric: MapIoU | None, device: torch.device):
+    """The metrics with every rank's counts added (one all-reduce each)."""
+    if metric is not None:
         names = sorted(metric.counts())
         sums = torch.tensor([metric.counts()[n] for n in names], dtype=torch.float64, device=device)
         dist.all_reduce(sums)
         metric = VehicleIoU()
         metric.merge_counts({n: (float(i), float(u)) for n, (i, u) in zip(names, sums.tolist())})
-    model.train()
-    return metric.results()
+    if map_metric is not None:
+        counts = torch.as_tensor(map_metric.counts(), device=device)
+        dist.all_reduce(counts)
+        map_metric = MapIoU()
+        map_metric.merge_counts(counts.cpu().numpy())
+    return metric, map_metric
+
+
+def map_row(results: dict[str, Any]) -> dict[str, float]:
+    """MapIoU's results as flat numbers for a metrics.jsonl row (and TensorBoard): mIoU@0.5,
+    mIoU@max and each class at 0.5 (``map_iou@0.5/CLASS``)."""
+    return {"mIoU@0.5": results["mIoU@0.5"], "mIoU@max": results["mIoU@max"],
+            **{f"map_iou@0.5/{name}": by_threshold["0.50"] for name, by_threshold in results["map_iou"].items()}}
 
 
 # --------------------------------------------------------------------------- fault tolerance
@@ -284,6 +329,14 @@ def check_train_options(cfg: TrainConfig) -> None:
                              "(the default), aot_eager or eager")
     if cfg.count_cuda_syncs < 0:
         raise Car1InputError(f"--count-cuda-syncs {cfg.count_cuda_syncs}: a number of steps, 0 or more")
+    if cfg.task not in TASKS:
+        raise Car1InputError(f"--task {cfg.task}: choose one of {', '.join(TASKS)}")
+    if cfg.map_labels is not None and cfg.map_labels not in MAP_LABEL_PROTOCOLS:
+        raise Car1InputError(f"--map-labels {cfg.map_labels}: choose one of {', '.join(MAP_LABEL_PROTOCOLS)}")
+    if cfg.map_loss is not None and cfg.map_loss not in MAP_LOSSES:
+        raise Car1InputError(f"--map-loss {cfg.map_loss}: choose one of {', '.join(MAP_LOSSES)}")
+    if cfg.task == "vehicle" and (cfg.map_labels or cfg.map_loss):
+        raise Car1InputError(f"--map-labels / --map-loss: for a map task only; add --task map or --task multitask")
     if cfg.label_protocol is not None and cfg.label_protocol not in LABEL_PROTOCOLS:
         raise Car1InputError(f"--labels {cfg.label_protocol}: choose one of {', '.join(LABEL_PROTOCOLS)}")
     check_modality_dropout(cfg.modality_dropout)
@@ -323,6 +376,15 @@ def run_setting(name: str, asked: Any, checkpoint: dict[str, Any] | None) -> Any
     if checkpoint is not None:
         return stored_setting(checkpoint["run_identity"], name)
     return NEW_RUN_VALUES[name]
+
+
+def run_settings(cfg: TrainConfig, checkpoint: dict[str, Any] | None) -> TrainConfig:
+    """``cfg`` with every NEW_RUN_VALUES setting resolved (:func:`run_setting`); a vehicle run has
+    no map settings (None)."""
+    values = {name: run_setting(name, getattr(cfg, name), checkpoint) for name in NEW_RUN_VALUES}
+    if cfg.task == "vehicle":
+        values.update(dict.fromkeys(MAP_SETTINGS))
+    return replace(cfg, **values)
 
 
 def run_label_protocol(asked: str | None, checkpoint: dict[str, Any] | None) -> str:
@@ -418,7 +480,7 @@ def forward_backward(net: torch.nn.Module, batch: dict[str, Any], loss_cfg, accu
     with net.no_sync() if no_sync else contextlib.nullcontext():
         with torch.autocast(device_type, dtype=amp_dtype, enabled=amp_dtype is not None):
             outputs = net(batch)
-        losses = car1_loss(outputs, batch, loss_cfg)
+        losses = task_loss(outputs, batch, loss_cfg)
         (losses["total"] / accumulation).backward()
     return losses
 
@@ -478,14 +540,18 @@ def checkpoint_payload(model: CaR1, cfg: TrainConfig, identity: dict[str, Any], 
             "grids": {g.name: g.describe() for g in (GRID_200, GRID_256)}}
 
 
-def record_validation(log: "MetricsLog | None", run: RunPosition, results: dict[str, float]) -> bool:
-    """The epoch's validation row and line; keeps the best IoU. True when it improved."""
+def record_validation(log: "MetricsLog | None", run: RunPosition, results: dict[str, float], task: str) -> bool:
+    """The epoch's validation row and line; keeps the best of the task's BEST_BY_TASK figure
+    (in ``run.best_iou``). True when it improved."""
     if log:
         log.write({"kind": "val", "step": run.step, "epoch": run.epoch, **results})
-        tqdm.write(f"epoch {run.epoch}: val vehicle IoU {results.get('vehicle', float('nan')):.2f}")
-    improved = results.get("vehicle", -1.0) > run.best_iou
+        said = [f"vehicle IoU {results['vehicle']:.2f}"] if "vehicle" in results else []
+        said += [f"map mIoU@0.5 {results['mIoU@0.5']:.2f} (@max {results['mIoU@max']:.2f})"] if "mIoU@0.5" in results else []
+        tqdm.write(f"epoch {run.epoch}: val " + ", ".join(said))
+    best_by = BEST_BY_TASK[task]
+    improved = results.get(best_by, -1.0) > run.best_iou
     if improved:
-        run.best_iou = results["vehicle"]
+        run.best_iou = results[best_by]
     return improved
 
 
@@ -507,12 +573,13 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         check_store_grids(path)
     # settings not given follow the run: compared where given, then resolved, then recorded whole
     checkpoint = checkpoint_to_resume(out, cfg.resume, run_identity(cfg, train_path, sample_recipe(cfg)))
-    cfg = replace(cfg, **{name: run_setting(name, getattr(cfg, name), checkpoint) for name in NEW_RUN_VALUES})
+    cfg = run_settings(cfg, checkpoint)
     recipe = sample_recipe(cfg)
     identity = run_identity(cfg, train_path, recipe)
     if checkpoint is None:
         image_weights = resolve_image_weights(cfg.image_weights, preset(cfg.preset).image).describe()
-        model_cfg = preset(cfg.preset, mode=cfg.mode, image={"weights": image_weights["path"] or "none"})
+        model_cfg = preset(cfg.preset, mode=cfg.mode, task=cfg.task, loss={"map_loss": cfg.map_loss or "bce"},
+                           image={"weights": image_weights["path"] or "none"})
     else:  # the image weights are in the checkpoint
         image_weights = checkpoint["image_weights"]
         model_cfg = config_from_dict({**checkpoint["config"], "image": {**checkpoint["config"]["image"], "weights": "none"}})
@@ -523,16 +590,12 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     device = rank_device(device_type, local_rank)  # current already (init_distributed)
     accumulation = accumulation_steps(cfg.effective_batch, cfg.batch_size, world)
     run = RunPosition.of_checkpoint(checkpoint, cfg.batch_size, world)
-    if master:
-        out.mkdir(parents=True, exist_ok=True)
-        # how the run is trained, readable without car1: the options, everything that makes its
-        # samples (run_identity: augmentation fields, store options, task) and the network's config
-        write_text_atomically(out / "config.json", json.dumps({**asdict(cfg), "image_weights_used": image_weights,
-                                                               "run_identity": identity, "model": config_to_dict(model_cfg)}, indent=2))
 
-    # ---- data: each rank its share of the training set, re-shuffled each epoch
+    # ---- data: each rank its share of the training set, re-shuffled each epoch (a store
+    # without the map layers a map task needs is refused here, before anything is written)
     common = dict(workers=cfg.workers, seed=cfg.seed, radar_filter=cfg.radar_filter, input_scale=cfg.input_scale,
-                  label_protocol=cfg.label_protocol, rank=rank, world_size=world, warp_on_device=warp_on_device, worker_type=cfg.loader)
+                  label_protocol=cfg.label_protocol, rank=rank, world_size=world, warp_on_device=warp_on_device,
+                  worker_type=cfg.loader, map_protocol=cfg.map_labels)
     train_loader = build_loader(train_path, augment=True, batch_size=cfg.batch_size, shuffle=True, drop_last=True,
                                 limit=cfg.limit_train, modality_dropout=cfg.modality_dropout,
                                 sweep_dropout=cfg.sweep_dropout, bev_aug=recipe["bev_aug"], **common)
@@ -549,6 +612,12 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     stop_at = total_steps if cfg.max_steps is None else min(total_steps, cfg.max_steps)
     micro_per_epoch = steps_per_epoch * accumulation  # a partial accumulation at an epoch's end is not run
     warmup_steps = max(1, round(cfg.warmup_epochs * steps_per_epoch))
+    if master:
+        out.mkdir(parents=True, exist_ok=True)
+        # how the run is trained, readable without car1: the options, everything that makes its
+        # samples (run_identity: augmentation fields, store options, task) and the network's config
+        write_text_atomically(out / "config.json", json.dumps({**asdict(cfg), "image_weights_used": image_weights,
+                                                               "run_identity": identity, "model": config_to_dict(model_cfg)}, indent=2))
 
     # ---- model, optimiser, schedule
     torch.manual_seed(cfg.seed)  # the initial weights (every rank the same; DDP also broadcasts rank 0's)
@@ -571,7 +640,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     net = DistributedDataParallel(model, device_ids=[local_rank] if device_type == "cuda" else None,
                                   broadcast_buffers=False) if distributed else model
     if master:
-        print(f"car1 train: {cfg.preset}/{cfg.mode}, {count_parameters(model) / 1e6:.2f} M parameters, image weights "
+        print(f"car1 train: {cfg.preset}/{cfg.mode}, task {cfg.task}"
+              + (f" ({cfg.map_labels} map labels, {cfg.map_loss} map loss)" if cfg.map_labels else "")
+              + f", {count_parameters(model) / 1e6:.2f} M parameters, image weights "
               f"{image_weights['name']}, {world} process(es) on {device_type}, batch {cfg.batch_size} x {world} x "
               f"{accumulation} accumulation = {per_step * accumulation}, {steps_per_epoch} steps/epoch, {total_steps} steps"
               + (f" (stopping at {stop_at})" if stop_at < total_steps else "")
@@ -646,7 +717,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         if run.micro_done == micro_per_epoch:
             run.epoch, run.micro_done = run.epoch + 1, 0
         # ---- validation and checkpoints at each epoch end (and at the final step)
-        improved = record_validation(log, run, validate(model, val_loader, device, amp_dtype, distributed))
+        improved = record_validation(log, run, validate(model, val_loader, device, amp_dtype, distributed), cfg.task)
         save("last.pt")
         last_save = time.monotonic()
         if improved:
@@ -662,5 +733,5 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     if distributed:
         barrier(device)
         dist.destroy_process_group()
-    return {"step": run.step, "epoch": run.epoch, "best_iou": run.best_iou, "out": str(out), "rank": rank,
+    return {"step": run.step, "epoch": run.epoch, "best_iou": run.best_iou, "best_by": BEST_BY_TASK[cfg.task], "out": str(out), "rank": rank,
             "skipped_steps": run.skipped, "first_step_tokens": first_step_tokens}
