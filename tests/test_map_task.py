@@ -73,6 +73,28 @@ def test_a_vehicle_model_is_the_one_before_the_task_and_old_configs_read_as_vehi
         preset("tiny", task="lanes")
 
 
+def test_docs_parameter_table_matches_count_parameters():
+    """docs/model.md's parameters per preset and task, counted on the meta device: the
+    multitask model, less its map heads (vehicle) or its vehicle heads (map); the vehicle model
+    is the multitask one without its map heads (test above)."""
+    import re
+
+    from car1_model.network.car1 import count_parameters
+    from car1_model.network.config import PRESETS
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "model.md").read_text()
+    table = {m[1]: [int(v.replace(",", "")) for v in m.groups()[1:]]
+             for m in re.finditer(r"^\| `(\w+)` \| ([\d,]+) \| ([\d,]+) \| ([\d,]+) \|$", text, re.M)}
+    assert set(table) == set(PRESETS)
+    for name, documented in table.items():
+        with torch.device("meta"):
+            model = build_car1(name, task="multitask")
+        total = count_parameters(model)
+        vehicle_heads, map_heads = (sum(count_parameters(h) for h in heads) for heads in
+                                    ((model.head, model.aux_head), (model.map_head, model.map_aux_head)))
+        assert [total - map_heads, total - vehicle_heads, total] == documented, name
+
+
 # --------------------------------------------------------------------------- losses
 
 

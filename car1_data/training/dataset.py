@@ -93,6 +93,10 @@ class Car1Dataset(Dataset):
     ``sweep_dropout`` P: with probability P a sample's radars keep only their newest k sweeps, k
     uniform in 1..the store's sweeps, from a generator of its own (car1_data.training.radar_history).
 
+    ``map_protocol`` "bevfusion" | "exact": samples carry the map layers ``map_200`` /
+    ``map_256`` (6, n, n) uint8 in MAP_CLASSES order (the map side of issue 25; until then a
+    store has none and asking for them is refused); None: no map layers.
+
     An index is a position (int) or an ``(epoch, position)`` pair; the loader's sampler sends
     pairs so persistent workers see the current epoch without being told.
     """

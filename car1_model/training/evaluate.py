@@ -446,9 +446,9 @@ def format_map_table(results: dict[str, Any]) -> str:
                      f"{best[name]:4.2f}  " + "  ".join(f" {cell(b['iou@0.5'][name])}" for b in bands.values()))
     lines.append(f"{'mean (mIoU)':<{width}}  {cell(results['mIoU@0.5'])}  {cell(results['mIoU@max'])}        "
                  + "  ".join(f" {cell(b['mIoU@0.5'])}" for b in bands.values()))
-    lines.append("@0.50: probability >= 0.5 (the CaR1 authors' metric); @max: each class at its best threshold of "
-                 + ", ".join(f"{t:.2f}" for t in results["map_thresholds"])
-                 + " chosen on this split itself (BEVFusion's headline, optimistic); bands at 0.5 (distance = max(|x|, |y|))")
+    lines.append("@0.50: probability >= 0.5 (the CaR1 authors' metric); bands at 0.5, distance max(|x|, |y|)")
+    lines.append("@max: each class at its best threshold of " + ", ".join(f"{t:.2f}" for t in results["map_thresholds"])
+                 + ", chosen on this split itself (BEVFusion's headline; optimistic)")
     return "\n".join(lines)
 
 
