@@ -316,6 +316,14 @@ def test_map_task_refused_on_a_store_without_map_layers_and_map_options_without_
     with pytest.raises(Car1InputError, match=r"train\.zarr: this store has no map layers.*car1 prepare --map on"):
         train(_config(train_cache, tmp_path / "run", task="map"))
     assert not (tmp_path / "run").exists()
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    refused = CliRunner().invoke(app, ["train", "--cache", str(train_cache), "--out", str(tmp_path / "cli"), "--preset",
+                                       "tiny", "--task", "multitask", "--workers", "0"])
+    assert refused.exit_code == 2 and "has no map layers" in refused.output and "car1 prepare --map on" in refused.output
+    assert not (tmp_path / "cli").exists()
     for option in ({"map_labels": "exact"}, {"map_loss": "focal"}):
         with pytest.raises(Car1InputError, match="for a map task only"):
             train(_config(train_cache, tmp_path / "run", task="vehicle", **option))

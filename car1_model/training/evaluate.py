@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from car1_data.conventions import GRID_200, GRID_256
+from car1_data.conventions import GRID_200, GRID_256, MAP_CLASSES
 from car1_data.labels import LABEL_PROTOCOLS, protocol_by_name
 from car1_data.errors import Car1InputError
 from car1_data.files import save_figure_atomically, write_text_atomically
@@ -38,11 +38,9 @@ from car1_data.training import radar_history
 
 from car1_model.network.car1 import CaR1
 from .checkpoints import load_checkpoint
-from car1_data.conventions import MAP_CLASSES
-
 from .metrics import IoUCounter, MapIoU, ProtocolIoU, ThresholdIoU, VehicleIoU, condition_of
 from .robustness import run_suite, score_loader, write_robustness_gallery
-from .train import build_loader, check_store_grids, to_device, use_fast_cuda_kernels
+from .train import MAP_LABEL_PROTOCOLS, build_loader, check_store_grids, to_device, use_fast_cuda_kernels
 
 DROPS = ("camera", "radar")
 
@@ -274,8 +272,6 @@ TIMING_BATCHES_KEPT = 8  # device-resident samples the timing loop cycles throug
 def checkpoint_map_labels(model: CaR1, data: dict[str, Any], asked: str | None) -> str | None:
     """The map layers' protocol to score: ``asked`` (--map-labels), else the run's own; None for
     a checkpoint without map heads (which refuses --map-labels)."""
-    from .train import MAP_LABEL_PROTOCOLS
-
     if asked is not None and asked not in MAP_LABEL_PROTOCOLS:
         raise Car1InputError(f"--map-labels {asked}: choose one of {', '.join(MAP_LABEL_PROTOCOLS)}")
     if not model.cfg.predicts_map:

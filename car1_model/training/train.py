@@ -42,7 +42,7 @@ from car1_model.network.config import MAP_LOSSES, TASKS, config_from_dict, confi
 from .distributed import agree_any, barrier, init_distributed, rank_device, seed_stochastic_layers
 from .profiling import CudaSyncCounter
 from car1_model.network.image_weights import resolve_image_weights
-from .losses import task_loss
+from .losses import car1_loss, task_loss
 from .metrics import MapIoU, VehicleIoU
 from .run_folder import (CHECKPOINT_FORMAT, MetricsLog, check_finite_state, checkpoint_to_resume, run_identity,
                          save_atomically, stored_setting)
@@ -480,7 +480,8 @@ def forward_backward(net: torch.nn.Module, batch: dict[str, Any], loss_cfg, accu
     with net.no_sync() if no_sync else contextlib.nullcontext():
         with torch.autocast(device_type, dtype=amp_dtype, enabled=amp_dtype is not None):
             outputs = net(batch)
-        losses = task_loss(outputs, batch, loss_cfg)
+        # vehicle heads only: car1_loss itself (what task_loss would compute; the fault tests patch it here)
+        losses = task_loss(outputs, batch, loss_cfg) if "map_logits" in outputs else car1_loss(outputs, batch, loss_cfg)
         (losses["total"] / accumulation).backward()
     return losses
 
