@@ -286,7 +286,17 @@ def test_multitask_trains_resumes_exactly_and_evaluates(train_cache, tmp_path, o
         100 * counts["tp"] / (counts["tp"] + counts["fp"] + counts["fn"] + 1e-7))
     table = format_table(results)
     assert "mean (mIoU)" in table and "chosen on this split itself" in table and "vehicle (" in table
-    json.dumps(results)  # the JSON writes
+    from typer.testing import CliRunner
+
+    from cli.main import app
+
+    ran = CliRunner().invoke(app, ["eval", "--cache", str(train_cache / "val.zarr"), "--checkpoint",
+                                   str(tmp_path / "straight" / "best.pt"), "--out", str(tmp_path / "cli.json"),
+                                   "--workers", "0", "--limit", "1", "--map-labels", "exact"])
+    assert ran.exit_code == 0, ran.output
+    written = json.loads((tmp_path / "cli.json").read_text())
+    assert written["map_labels"] == "exact" and written["map_thresholds"] == [0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65]
+    assert "mean (mIoU)" in ran.output and (tmp_path / "cli_map.png").is_file() and "map gallery:" in ran.output
 
 
 def test_map_run_keeps_best_by_miou_and_a_vehicle_checkpoint_refuses_map_labels(train_cache, tmp_path, one_thread,

@@ -2,9 +2,9 @@
 resume it, atomic checkpoints, and its logs (metrics.jsonl, optional TensorBoard events).
 
 A run folder holds ``config.json``, ``last.pt`` (saved every ``--checkpoint-every`` minutes and
-at each epoch end), ``best.pt`` (best val vehicle IoU; map mIoU@0.5 for --task map), ``metrics.jsonl`` (one row per optimiser step,
-validation, skipped step and resume), ``curves.png`` and, with tensorboard installed,
-``tensorboard/``. Only rank 0 writes.
+at each epoch end), ``best.pt`` (best val vehicle IoU; map mIoU@0.5 for ``--task map``),
+``metrics.jsonl`` (one row per optimiser step, validation, skipped step and resume),
+``curves.png`` and, with tensorboard installed, ``tensorboard/``. Only rank 0 writes.
 """
 from __future__ import annotations
 
