@@ -3,30 +3,31 @@ hand computations and torchvision, MapIoU against a naive count, and train / res
 multitask run.
 
 Until prepared stores carry the map layers, the end-to-end tests wrap the dataset in
-``FixtureMapDataset``: a TEST FIXTURE whose samples carry map layers derived from the sample's
-own vehicle targets (so they sit at the augmented pose, as the real ones will).
+tests/map_fixtures.py's ``FixtureMapDataset``: a TEST FIXTURE whose samples carry map layers
+derived from the sample's own vehicle targets (so they sit at the augmented pose, as the real
+ones will).
 """
 from __future__ import annotations
 
 import json
-import math
+import subprocess
+import sys
 from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 from car1_data.conventions import MAP_CLASSES
 from car1_data.errors import Car1InputError
-from car1_data.training.dataset import Car1Dataset
 from car1_model.network.car1 import CaR1, build_car1
 from car1_model.network.config import LossConfig, config_from_dict, config_to_dict, preset
 from car1_model.network.synthetic import synthetic_batch
 from car1_model.training.losses import car1_loss, map_loss, task_loss
 from car1_model.training.metrics import MAP_THRESHOLDS, MapIoU, distance_band_masks
 from car1_model.training.train import TrainConfig, train
+from tests.map_fixtures import FixtureMapDataset
 
 
 # --------------------------------------------------------------------------- network
@@ -208,30 +209,6 @@ def test_map_iou_equals_a_naive_count_and_merges_like_one_pass():
 # --------------------------------------------------------------------------- training and eval
 
 
-def fixture_map_layers(target: np.ndarray) -> np.ndarray:
-    """TEST FIXTURE: six (n, n) uint8 layers from a (1, n, n) vehicle target: class c = the
-    target moved c cells along j (class 0: its complement), so each layer follows the sample."""
-    occupied = np.asarray(target[0]) > 0.5
-    layers = [~occupied] + [np.roll(occupied, c, axis=1) for c in range(1, len(MAP_CLASSES))]
-    return np.stack(layers).astype(np.uint8)
-
-
-class FixtureMapDataset(Car1Dataset):
-    """TEST FIXTURE until stores carry map layers: Car1Dataset whose samples carry map_200 /
-    map_256 made by ``fixture_map_layers`` when a map protocol is asked for."""
-
-    def __init__(self, *args, map_protocol=None, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.fixture_map_protocol = map_protocol
-
-    def _sample(self, key, stored_out=None):
-        sample = super()._sample(key, stored_out)
-        if self.fixture_map_protocol is not None:
-            for grid in ("200", "256"):
-                sample[f"map_{grid}"] = fixture_map_layers(sample[f"target_{grid}"])
-        return sample
-
-
 @pytest.fixture
 def fixture_maps(monkeypatch):
     monkeypatch.setattr("car1_model.training.train.Car1Dataset", FixtureMapDataset)
@@ -245,14 +222,25 @@ def _config(cache: Path, out: Path, **kw) -> TrainConfig:
     return TrainConfig(**base)
 
 
-def test_multitask_trains_resumes_exactly_and_evaluates(train_cache, tmp_path, one_thread, fixture_maps):
-    """Two steps of --task multitask: map parts in every train row, both figures in the val row,
-    best.pt by vehicle IoU; a run stopped after step 1 and resumed from its last.pt ends with the
-    weights of the uninterrupted run, bit for bit; car1 eval then scores both tasks."""
-    from car1_model.training.evaluate import evaluate, format_table
+def _cli(cache: Path, out: Path) -> list[str]:
+    """``_config``'s run as a car1 train command line."""
+    args = {"--cache": cache, "--out": out, "--preset": "tiny", "--mode": "radar", "--task": "multitask", "--epochs": 1,
+            "--batch-size": 1, "--effective-batch": 1, "--workers": 0, "--limit-train": 3, "--limit-val": 2,
+            "--input-scale": 0.2, "--seed": 3, "--checkpoint-every": 0}
+    return [sys.executable, "-m", "cli", "train", *[str(x) for kv in args.items() for x in kv]]
 
-    straight = train(_config(train_cache, tmp_path / "straight", max_steps=2))
-    assert straight["step"] == 2 and straight["best_by"] == "vehicle"
+
+def test_multitask_trains_resumes_exactly_after_kill_9_and_evaluates(train_cache, tmp_path, one_thread, fixture_maps):
+    """Three steps of --task multitask: map parts in every train row, both figures in the val row,
+    best.pt by vehicle IoU; the same run killed (kill -9) after step 2 and run again continues
+    from its last.pt and ends with the weights and rows of the uninterrupted run, bit for bit;
+    car1 eval then scores both tasks."""
+    from car1_model.training.evaluate import evaluate, format_table
+    from tests import faults
+    from tests.test_train_faults import ROOT as REPO, TIMEOUT, kill_9_at_step
+
+    straight = train(_config(train_cache, tmp_path / "straight", limit_train=3))
+    assert straight["step"] == 3 and straight["best_by"] == "vehicle"
     rows = [json.loads(line) for line in (tmp_path / "straight" / "metrics.jsonl").read_text().splitlines()]
     steps, vals = [r for r in rows if r["kind"] == "train"], [r for r in rows if r["kind"] == "val"]
     assert all({"bce", "dice", "aux_bce", "map_bce", "map_aux", "map", "total"} <= set(r) for r in steps)
@@ -262,17 +250,23 @@ def test_multitask_trains_resumes_exactly_and_evaluates(train_cache, tmp_path, o
     assert (written["task"], written["map_labels"], written["map_loss"]) == ("multitask", "bevfusion", "bce")
     assert written["run_identity"]["task"] == "multitask" and written["model"]["task"] == "multitask"
 
-    train(_config(train_cache, tmp_path / "resumed", max_steps=1))
-    resumed = train(_config(train_cache, tmp_path / "resumed", max_steps=2))
-    assert resumed["step"] == 2
+    run = tmp_path / "resumed"
+    env = faults.subprocess_env(tmp_path, REPO, {"fixture_maps": True})
+    kill_9_at_step(_cli(train_cache, run), env, run, 2)
+    done = subprocess.run(_cli(train_cache, run), env=env, capture_output=True, text=True, timeout=TIMEOUT)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "resuming" in done.stdout and "task multitask (bevfusion map labels, bce map loss)" in done.stdout
     a = torch.load(tmp_path / "straight" / "last.pt", map_location="cpu", weights_only=True)["model"]
-    b = torch.load(tmp_path / "resumed" / "last.pt", map_location="cpu", weights_only=True)["model"]
+    b = torch.load(run / "last.pt", map_location="cpu", weights_only=True)["model"]
+    assert a.keys() == b.keys() and any(k.startswith("map_head.") for k in a)
     for name in a:
         torch.testing.assert_close(a[name], b[name], rtol=0, atol=0, msg=name)
+    again = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["map"] for r in again if r["kind"] == "train"] == [r["map"] for r in steps]
     with pytest.raises(Car1InputError, match="task 'multitask' there, 'map' here"):
-        train(_config(train_cache, tmp_path / "resumed", task="map", max_steps=3))
+        train(_config(train_cache, run, task="map", limit_train=3))
     with pytest.raises(Car1InputError, match="map_labels 'bevfusion' there, 'exact' here"):
-        train(_config(train_cache, tmp_path / "resumed", map_labels="exact", max_steps=3))
+        train(_config(train_cache, run, map_labels="exact", limit_train=3))
 
     results = evaluate(tmp_path / "straight" / "best.pt", train_cache / "val.zarr", workers=0, limit=2, progress=False,
                        gallery=tmp_path / "eval.png", gallery_count=2)

@@ -336,7 +336,7 @@ def check_train_options(cfg: TrainConfig) -> None:
     if cfg.map_loss is not None and cfg.map_loss not in MAP_LOSSES:
         raise Car1InputError(f"--map-loss {cfg.map_loss}: choose one of {', '.join(MAP_LOSSES)}")
     if cfg.task == "vehicle" and (cfg.map_labels or cfg.map_loss):
-        raise Car1InputError(f"--map-labels / --map-loss: for a map task only; add --task map or --task multitask")
+        raise Car1InputError("--map-labels / --map-loss: for a map task only; add --task map or --task multitask")
     if cfg.label_protocol is not None and cfg.label_protocol not in LABEL_PROTOCOLS:
         raise Car1InputError(f"--labels {cfg.label_protocol}: choose one of {', '.join(LABEL_PROTOCOLS)}")
     check_modality_dropout(cfg.modality_dropout)
