@@ -358,3 +358,26 @@ def test_an_old_run_folder_resumes_as_vehicle_and_refuses_a_map_task_by_name(tmp
     resolved = run_settings(multitask, None)
     assert (resolved.map_labels, resolved.map_loss) == ("bevfusion", "bce")  # a new map run: BEVFusion's labels, the authors' loss
     assert asdict(run_settings(cfg, None))["map_labels"] is None
+
+
+def test_ddp_validation_adds_every_ranks_map_counts(train_cache, tmp_path, one_thread, fixture_maps):
+    """2 ranks (gloo) validate 3 samples unevenly (2 + 1): the val row's map and vehicle figures
+    are those of one process evaluating the same checkpoint on all 3 (counts are integers, so
+    equal exactly)."""
+    from car1_model.training.evaluate import evaluate
+    from tests import faults
+    from tests.test_train_faults import ROOT as REPO, TIMEOUT
+
+    run = tmp_path / "ddp"
+    command = [*_cli(train_cache, run), "--nproc-per-node", "2", "--limit-train", "2", "--effective-batch", "2",
+               "--limit-val", "3", "--sync-bn", "none"]
+    done = subprocess.run(command, env=faults.subprocess_env(tmp_path, REPO, {"fixture_maps": True}),
+                          capture_output=True, text=True, timeout=TIMEOUT)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "2 process(es)" in done.stdout
+    val = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if '"kind": "val"' in line][-1]
+    one = evaluate(run / "last.pt", train_cache / "val.zarr", workers=0, limit=3, progress=False)
+    assert one["samples"] == 3
+    assert val["mIoU@0.5"] == one["mIoU@0.5"] and val["mIoU@max"] == one["mIoU@max"]
+    assert all(val[f"map_iou@0.5/{name}"] == one["map_iou"][name]["0.50"] for name in MAP_CLASSES)
+    assert val["vehicle"] == one["iou"]["vehicle"]
