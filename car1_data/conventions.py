@@ -57,9 +57,6 @@ VISIBILITY_TOKENS: tuple[int, ...] = (1, 2, 3, 4)
 # CaR1 / SimpleBEV: vehicles under 40 % visibility are not targets (their cells are ignored).
 MIN_TARGET_VISIBILITY = 2
 VEHICLE_CATEGORY_PREFIX = "vehicle."
-# The map layers' classes, in channel order (BEVFusion's map segmentation benchmark; divider =
-# road_divider + lane_divider of the nuScenes map expansion): map_200 / map_256 channels.
-MAP_CLASSES: tuple[str, ...] = ("drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area", "divider")
 
 
 # --------------------------------------------------------------------------- grids

@@ -96,8 +96,10 @@ class Car1Dataset(Dataset):
     uniform in 1..the store's sweeps, from a generator of its own (car1_data.training.radar_history).
 
     ``map_protocol`` "bevfusion" | "exact": samples carry the map layers ``map_200`` /
-    ``map_256`` (6, n, n) uint8 in MAP_CLASSES order (the map side of issue 25; until then a
-    store has none and asking for them is refused); None: no map layers.
+    ``map_256`` (6, n, n) uint8 in MAP_CLASSES order, in the cells of ``target_*``: the store's
+    rasters for a sample as stored, else rasterised from its stored map geometry at the
+    augmented view (a store prepared without map layers is refused, naming ``--map on``);
+    None: no map layers.
 
     An index is a position (int) or an ``(epoch, position)`` pair; the loader's sampler sends
     pairs so persistent workers see the current epoch without being told.
@@ -111,11 +113,6 @@ class Car1Dataset(Dataset):
                  corruption: Corruption | None = None, radar_sweeps: int | None = None,
                  sweep_dropout: float = 0.0, map_protocol: str | None = None):
         self.store_path = str(store_path)
-        # the map layers' protocol (map_200 / map_256 per sample); None: no map layers
-        self.map_protocol = map_protocol
-        if map_protocol is not None:  # the map side of issue 25 replaces this
-            raise Car1InputError(f"{self.store_path}: this store has no map layers (map_protocol {map_protocol!r}); "
-                                 "prepare it again with car1 prepare --map on")
         self.modality_dropout = check_modality_dropout(modality_dropout)
         self.corruption = corruption
         self.warp_images = bool(warp_images)
