@@ -1,6 +1,7 @@
-"""Build a synthetic world: each scene end to end (motion, renders, radar, lidar, records),
-then the tables, splits and the completion marker, in a temporary folder renamed into
-place at the end, so a half-written world never looks complete."""
+"""Build a synthetic world: the scenes placed apart in their locations' frames, each scene end
+to end (motion, renders, radar, lidar, records), then per location the semantic-prior PNG and
+the map expansion, the tables, splits and the completion marker, in a temporary folder renamed
+into place at the end, so a half-written world never looks complete."""
 from __future__ import annotations
 
 import multiprocessing as mp
@@ -17,8 +18,9 @@ import numpy as np
 from car1_data.conventions import CAMERA_ORDER, RADAR_ORDER, REF_CHANNEL, rotation_from_euler, rotation_to_quaternion
 from car1_data.errors import Car1InputError
 from car1_data.nuscenes.radar_pcd import write_radar_pcd
-from car1_data.synth import catalog, lidar, radar, render, tables
+from car1_data.synth import catalog, expansion, lidar, radar, render, tables
 from car1_data.synth import world as W
+from car1_data.synth.streetmap import build_street_map
 from car1_data.synth.rig import CAMERA_OFFSETS_MS, RADAR_PERIOD_US, SAMPLE_PERIOD_US, make_rig
 
 COMPLETE_MARKER = "car1_synth_complete.json"
@@ -36,6 +38,7 @@ class SynthConfig:
     val_scenes: int | None = None  # default: a quarter of the scenes (at least 1 when there are 2+)
     workers: int = 2
     jpeg_quality: int = 90
+    map: bool = True  # write maps/expansion/<location>.json (the images show the street either way)
 
     def validate(self) -> None:
         if self.scenes < 1:
@@ -79,15 +82,28 @@ def _forced_vehicles(index: int, n_scenes: int) -> list[str]:
     return [c for j, c in enumerate(names) if j % n_scenes == index]
 
 
-def build_scene(index: int, config: SynthConfig, root: Path, progress: Callable[[], None] | None = None) -> dict:
-    """Generate scene ``index`` into ``root`` (files) and return its table records."""
+def make_scene(index: int, config: SynthConfig, offset: tuple[float, float] = (0.0, 0.0)) -> W.Scene:
     scene = W.generate_scene(index, config.seed, config.samples_per_scene, config.objects_per_scene,
                              _forced_vehicles(index, config.scenes))
     scene.name = scene_names(config)[index]
+    scene.place(offset)
+    return scene
+
+
+def scene_offsets(config: SynthConfig) -> list[tuple[float, float]]:
+    """Where each scene goes in its location's frame (``world.place_apart`` of the streets' footprints)."""
+    scenes = [make_scene(i, config) for i in range(config.scenes)]
+    return W.place_apart([s.location for s in scenes], [build_street_map(s).footprint() for s in scenes])
+
+
+def build_scene(index: int, config: SynthConfig, root: Path, offset: tuple[float, float],
+                progress: Callable[[], None] | None = None) -> dict:
+    """Generate scene ``index`` (placed at ``offset``) into ``root`` (files) and return its table records."""
+    scene = make_scene(index, config, offset)
     rng = np.random.default_rng([config.seed, index, 0xF11E])
     tok = tables.Tokens(np.random.default_rng([config.seed, index, 0x70C]))
     rig = make_rig(rng)
-    raster = render.build_ground_raster(scene)
+    raster = render.build_ground_raster(build_street_map(scene))
     noise = render.noise_field(rng, 1600, 900)
 
     t0_us = _BASE_TIMESTAMP_US + index * 3_600_000_000 + int(rng.integers(0, 1_000_000_000))
@@ -96,15 +112,11 @@ def build_scene(index: int, config: SynthConfig, root: Path, progress: Callable[
     vehicle = "n008" if boston else "n015"
     logfile = f"{vehicle}-{date}{'-0400' if boston else '+0800'}"
 
-    log_token, map_token = tok(), tok()
+    log_token = tok()
     recs: dict[str, list[dict]] = {name: [] for name in tables.TABLE_NAMES if name not in
-                                   ("category", "attribute", "visibility", "sensor")}
+                                   ("category", "attribute", "visibility", "sensor", "map")}
     recs["log"].append({"token": log_token, "logfile": logfile, "vehicle": vehicle,
                         "date_captured": date[:10], "location": scene.location})
-    map_rel = f"maps/{map_token}.png"
-    (root / "maps").mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(root / map_rel), raster.semantic_prior())
-    recs["map"].append({"category": "semantic_prior", "token": map_token, "filename": map_rel, "log_tokens": [log_token]})
 
     calib = {}
     for ch, cam in rig.cameras.items():
@@ -242,8 +254,33 @@ def build_scene(index: int, config: SynthConfig, root: Path, progress: Callable[
 
 
 def _scene_worker(args):
-    index, config, root = args
-    return index, build_scene(index, config, Path(root))
+    index, config, root, offset = args
+    return index, build_scene(index, config, Path(root), offset)
+
+
+def write_location_maps(root: Path, config: SynthConfig, offsets: list[tuple[float, float]],
+                        log_tokens: list[str]) -> list[dict]:
+    """Per location (in order of first use): the semantic-prior PNG ``maps/<token>.png`` and
+    with ``config.map`` the expansion ``maps/expansion/<location>.json``; returns the map table."""
+    scenes = [make_scene(i, config, offsets[i]) for i in range(config.scenes)]
+    records = []
+    (root / "maps").mkdir(parents=True, exist_ok=True)
+    for loc in dict.fromkeys(s.location for s in scenes):
+        members = [s for s in scenes if s.location == loc]
+        streets = [build_street_map(s) for s in members]
+        prior = render.location_prior([render.build_ground_raster(st) for st in streets])
+        token = tables.Tokens(np.random.default_rng([config.seed, W.LOCATIONS.index(loc), 0x3A9]))()
+        filename = f"maps/{token}.png"
+        cv2.imwrite(str(root / filename), prior)
+        records.append({"category": "semantic_prior", "token": token, "filename": filename,
+                        "log_tokens": [log_tokens[s.index] for s in members]})
+        if config.map:
+            height, width = prior.shape
+            out = expansion.empty_expansion((width * W.MAP_RESOLUTION, height * W.MAP_RESOLUTION))
+            for s, st in zip(members, streets):
+                expansion.add_street(out, st, tables.Tokens(np.random.default_rng([config.seed, s.index, 0xE4A])))
+            expansion.write_expansion(root / "maps" / "expansion" / f"{loc}.json", out)
+    return records
 
 
 def generate_world(out_dir: str | os.PathLike, config: SynthConfig, overwrite: bool = False,
@@ -263,7 +300,8 @@ def generate_world(out_dir: str | os.PathLike, config: SynthConfig, overwrite: b
     tmp.mkdir()
     try:
         results: dict[int, dict] = {}
-        jobs = [(i, config, str(tmp)) for i in range(config.scenes)]
+        offsets = scene_offsets(config)
+        jobs = [(i, config, str(tmp), offsets[i]) for i in range(config.scenes)]
         if config.workers > 1 and config.scenes > 1:
             ctx = mp.get_context("spawn")
             with ctx.Pool(min(config.workers, config.scenes)) as pool:
@@ -273,11 +311,12 @@ def generate_world(out_dir: str | os.PathLike, config: SynthConfig, overwrite: b
                         progress(config.samples_per_scene)
         else:
             for i in range(config.scenes):
-                results[i] = build_scene(i, config, tmp, (lambda: progress(1)) if progress else None)
+                results[i] = build_scene(i, config, tmp, offsets[i], (lambda: progress(1)) if progress else None)
         merged = {
             "category": tables.category_records(), "attribute": tables.attribute_records(),
             "visibility": tables.visibility_records(), "sensor": tables.sensor_records(),
         }
+        merged["map"] = write_location_maps(tmp, config, offsets, [results[i]["log"][0]["token"] for i in range(config.scenes)])
         for name in tables.TABLE_NAMES:
             if name not in merged:
                 merged[name] = [r for i in range(config.scenes) for r in results[i][name]]

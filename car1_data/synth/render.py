@@ -1,8 +1,8 @@
 """Camera images of the synthetic world, and the visibility of every object.
 
 Each image is rendered from the 3D scene at the camera's own timestamp and ego pose:
-sky, a textured ground plane (road, markings, pavement, verge from the scene's ground
-raster, distance haze), then every object as shaded box faces with a per-pixel z-buffer
+sky, a textured ground plane (asphalt, paint, pavement, car park, verge: the ground raster
+painted from the scene's street map, with distance haze), then every object as shaded box faces with a per-pixel z-buffer
 (the depth of a face at a pixel comes from its plane, so occlusion is exact for boxes).
 The z-buffer's object-id image gives each object's visible pixel count; the count of its
 own silhouette (rendered alone) is the denominator of its visible fraction.
@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from car1_data.conventions import invert
+from car1_data.synth import streetmap as S
 from car1_data.synth import world as W
 from car1_data.synth.rig import Camera
 
@@ -34,57 +35,81 @@ _FACES = (
     ((0, 2, 6, 4), (0.0, 0.0, 1.0)),  # top    z+
 )
 
-GROUND_OFFROAD, GROUND_ROAD, GROUND_PAVEMENT, GROUND_MARKING, GROUND_YELLOW = 0, 1, 2, 3, 4
-_GROUND_RGB = np.array([[96, 112, 72], [78, 78, 82], [168, 156, 132], [215, 215, 210], [205, 175, 60]], dtype=np.float32)
+GROUND_OFFROAD, GROUND_ROAD, GROUND_PAVEMENT, GROUND_MARKING, GROUND_YELLOW, GROUND_CARPARK = 0, 1, 2, 3, 4, 5
+# verge (grass, also the median islands), asphalt, pavement, white paint, yellow paint, car-park paving
+_GROUND_RGB = np.array([[96, 112, 72], [78, 78, 82], [168, 156, 132], [215, 215, 210], [205, 175, 60],
+                        [128, 98, 84]], dtype=np.float32)
+_PAINT_CLASS = {S.MARKING: GROUND_MARKING, S.YELLOW: GROUND_YELLOW}
 
 
 # ---------------------------------------------------------------------- ground raster
 
 @dataclass
 class GroundRaster:
-    """Ground classes on the map grid: pixel (row, col) covers global x in
-    [col r, (col+1) r) and y in [(H-row-1) r, (H-row) r), the devkit's MapMask convention."""
+    """Ground classes on a grid aligned with the map PNG's: pixel (row, col) covers global x in
+    [x0 + col r, x0 + (col+1) r) and y in [y0 + (H-row-1) r, y0 + (H-row) r), the devkit's
+    MapMask convention shifted by the origin (x0, y0) (whole metres)."""
 
     classes: np.ndarray  # (H, W) uint8
     resolution: float
+    origin: tuple[float, float] = (0.0, 0.0)
 
     def lookup(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         H, Wd = self.classes.shape
-        col = np.floor(x / self.resolution).astype(np.int64)
-        row = H - 1 - np.floor(y / self.resolution).astype(np.int64)
+        col = np.floor((x - self.origin[0]) / self.resolution).astype(np.int64)
+        row = H - 1 - np.floor((y - self.origin[1]) / self.resolution).astype(np.int64)
         inside = (col >= 0) & (col < Wd) & (row >= 0) & (row < H)
         out = np.zeros(x.shape, dtype=np.uint8)
         out[inside] = self.classes[row[inside], col[inside]]
         return out
 
     def semantic_prior(self) -> np.ndarray:
-        """The map PNG: 255 on drivable surface and pavements, 0 elsewhere."""
+        """The map PNG's pixels: 255 on drivable surface, car parks and pavements, 0 elsewhere."""
         return np.where(self.classes != GROUND_OFFROAD, 255, 0).astype(np.uint8)
 
 
-def build_ground_raster(scene: W.Scene) -> GroundRaster:
+RASTER_MARGIN = 2.0  # metres of verge around the street (beyond it the lookup is verge anyway)
+
+
+def build_ground_raster(street: S.StreetMap) -> GroundRaster:
+    """The street's ground classes at the map's 0.1 m: pavements, then the drivable area with
+    its islands cleared back to verge, the car park's paving, then the paint."""
     r = W.MAP_RESOLUTION
-    width, height = scene.map_size_px
+    lo, hi = street.footprint()
+    x0, y0 = np.floor(lo - RASTER_MARGIN)
+    width, height = (np.ceil((hi + RASTER_MARGIN - (x0, y0)) / r)).astype(int)
     classes = np.zeros((height, width), dtype=np.uint8)
 
     def to_px(poly: np.ndarray) -> np.ndarray:
-        px = np.stack([poly[:, 0] / r, height - poly[:, 1] / r], axis=1)
+        px = np.stack([(poly[:, 0] - x0) / r, height - (poly[:, 1] - y0) / r], axis=1)
         return np.round(px * 16).astype(np.int32)
 
-    road = scene.road
-    for a, b in W.PAVEMENTS:
-        cv2.fillPoly(classes, [to_px(road.band_polygon(a, b))], GROUND_PAVEMENT, lineType=cv2.LINE_8, shift=4)
-    cv2.fillPoly(classes, [to_px(road.band_polygon(*W.ROAD_EDGES))], GROUND_ROAD, lineType=cv2.LINE_8, shift=4)
-    # Painted lines, 0.15 m wide; dashes 3 m painted, 6 m gap.
-    for d, dashed in W.MARKINGS:
-        cls = GROUND_YELLOW if d == 1.8 else GROUND_MARKING
-        if dashed:
-            starts = np.arange(road.s[0], road.s[-1] - 3.0, 9.0)
-            polys = [to_px(road.band_polygon(d - 0.075, d + 0.075, s0, s0 + 3.0)) for s0 in starts]
-        else:
-            polys = [to_px(road.band_polygon(d - 0.075, d + 0.075))]
-        cv2.fillPoly(classes, polys, cls, lineType=cv2.LINE_8, shift=4)
-    return GroundRaster(classes, r)
+    def fill(areas: list[np.ndarray], cls: int) -> None:
+        cv2.fillPoly(classes, [to_px(a) for a in areas], cls, lineType=cv2.LINE_8, shift=4)
+
+    fill([w.exterior for w in street.walkways], GROUND_PAVEMENT)
+    fill([street.road.exterior, street.carpark_drivable.exterior], GROUND_ROAD)
+    fill(street.road.holes, GROUND_OFFROAD)
+    fill([street.carpark.exterior], GROUND_CARPARK)
+    for colour, cls in _PAINT_CLASS.items():
+        fill([p for p, c in street.paint if c == colour], cls)
+    return GroundRaster(classes, r, (float(x0), float(y0)))
+
+
+def location_prior(rasters: list[GroundRaster]) -> np.ndarray:
+    """The semantic-prior PNG of one location: its scenes' rasters pasted into one image whose
+    bottom-left pixel is the global origin (scenes placed apart never overlap; max to be safe)."""
+    r = rasters[0].resolution
+    corners = [(g.origin[0] / r + g.classes.shape[1], g.origin[1] / r + g.classes.shape[0]) for g in rasters]
+    width = int(round(max(c[0] for c in corners))) + int(round(W.MAP_MARGIN / r))
+    height = int(round(max(c[1] for c in corners))) + int(round(W.MAP_MARGIN / r))
+    prior = np.zeros((height, width), dtype=np.uint8)
+    for g in rasters:
+        h, w = g.classes.shape
+        col, row_bottom = int(round(g.origin[0] / r)), height - int(round(g.origin[1] / r))
+        view = prior[row_bottom - h: row_bottom, col: col + w]
+        np.maximum(view, g.semantic_prior(), out=view)
+    return prior
 
 
 # ---------------------------------------------------------------------- rendering

@@ -10,6 +10,14 @@ the centre line of the ego's lane:
     -5.9           bike lane (same direction)          +7.2, +3.6     oncoming lanes
     -3.6, 0.0      lanes in the ego's direction
 Buildings (radar clutter only, not drawn) stand behind the pavements.
+
+Along the road where the cameras look (``Street``): zebra crossings with stop lines before
+them in both directions, a median island on the centre line (a hole in the drivable area) and
+a car park behind one pavement, reached by a driveway through it. ``streetmap`` turns these
+into the map's polygons and lines; the images are painted from the same geometry.
+
+Scenes come two by two from each of the four nuScenes locations, and ``place_apart`` puts the
+scenes of one location side by side in its global frame, so one map serves them all.
 """
 from __future__ import annotations
 
@@ -30,8 +38,20 @@ PARKING = (-7.6, 10.8)
 ROAD_EDGES = (-8.8, 12.3)
 PAVEMENTS = ((-12.0, -8.8), (12.3, 15.5))
 BUILDING_LINES = (-14.5, 18.0)
-# Painted lines: (d, dashed, colour class)
+# Painted lines: (d, dashed); the solid one at +1.8 is the yellow road divider.
 MARKINGS = ((-1.8, True), (1.8, False), (5.4, True), (-5.3, False))
+ROAD_DIVIDER = 1.8
+LANE_EDGES_SAME = (-5.3, -1.8, 1.8)  # right to left: bike-lane line, lane line, road divider
+LANE_EDGES_ONCOMING = (1.8, 5.4, 9.0)  # the oncoming lanes' outer edge (9.0) has no paint
+BIKE_LANE_EDGE = -6.5  # the bike lane spans -6.5 .. -5.3
+# Street features (``Street``), in road coordinates.
+ISLAND_D = (1.45, 2.15)  # the median island straddles the centre line, between the lanes' traffic
+ISLAND_LENGTH = 14.0
+CROSSING_WIDTH = 4.0  # along the road
+STOP_GAP, STOP_DEPTH = 0.5, 2.0  # a stop-line area ends 0.5 m before the crossing, 2 m deep
+CARPARK_DEPTH, CARPARK_LENGTH, DRIVEWAY_WIDTH = 12.0, 36.0, 6.0
+LOCATIONS = ("boston-seaport", "singapore-onenorth", "singapore-queenstown", "singapore-hollandvillage")
+SCENES_PER_LOCATION_RUN = 2  # consecutive scenes share a location (and so a map), as logs do
 
 
 @dataclass
@@ -90,6 +110,61 @@ class Road:
         xa, ya, _ = self.point(s, d0)
         xb, yb, _ = self.point(s, d1)
         return np.concatenate([np.stack([xa, ya], 1), np.stack([xb, yb], 1)[::-1]])
+
+
+@dataclass(frozen=True)
+class Street:
+    """Where the street's features lie along the road (arc lengths s, metres)."""
+
+    crossings: tuple[float, ...]  # centre of each zebra crossing
+    islands: tuple[tuple[float, float], ...]  # s ranges of the median islands
+    carpark_side: float  # +1: behind the left pavement, -1: behind the right one
+    carpark: tuple[float, float]  # s range of the lot
+    driveway: tuple[float, float]  # s range of its driveway through the pavement
+
+    @classmethod
+    def plan(cls, rng: np.random.Generator, road: Road, s_lo: float, s_hi: float) -> "Street":
+        """Features in [s_lo, s_hi] (where the cameras look), in a random order with random gaps."""
+        span = s_hi - s_lo
+        n_cross = int(rng.integers(1, 3)) + int(span // 150)
+        n_island = 1 + int(span // 200)
+        kinds = np.array([0] * n_cross + [1] * n_island)[rng.permutation(n_cross + n_island)]
+        lengths = np.where(kinds == 0, 2 * (CROSSING_WIDTH / 2 + STOP_GAP + STOP_DEPTH) + 3.0, ISLAND_LENGTH + 6.0)
+        gaps = rng.dirichlet(np.ones(len(kinds) + 1)) * max(span - lengths.sum(), 0.0)
+        crossings, islands = [], []
+        pos = s_lo
+        for kind, length, gap in zip(kinds, lengths, gaps):
+            pos += gap
+            centre = pos + length / 2
+            if kind == 0:
+                crossings.append(round(float(centre), 2))
+            else:
+                islands.append((round(float(centre - ISLAND_LENGTH / 2), 2), round(float(centre + ISLAND_LENGTH / 2), 2)))
+            pos += length
+        # The car park: on a random side, unless the road curves so tightly that its far edge
+        # would fold over on the inside of the bend (then on the outside).
+        c0 = float(rng.uniform(s_lo, max(s_hi - CARPARK_LENGTH, s_lo)))
+        c1 = c0 + CARPARK_LENGTH
+        side = float(rng.choice([-1.0, 1.0]))
+        kappa = np.gradient(np.unwrap(road.heading), road.s)
+        near = (road.s >= c0) & (road.s <= c1)
+        if (kappa[near] * side * (PAVEMENTS[1][1] + CARPARK_DEPTH)).max(initial=0.0) > 0.6:
+            side = -side
+        zones = [cls.crossing_zone(c) for c in crossings]
+        starts = c0 + 3.0 + rng.permutation(np.arange(0.0, CARPARK_LENGTH - DRIVEWAY_WIDTH - 6.0 + 1e-9, 3.0))
+        d0 = float(starts[0])
+        for s in starts:  # a driveway clear of the crossings if one fits
+            if all(s + DRIVEWAY_WIDTH < a - 1.0 or s > b + 1.0 for a, b in zones):
+                d0 = float(s)
+                break
+        return cls(tuple(crossings), tuple(islands), side, (round(c0, 2), round(c1, 2)),
+                   (round(d0, 2), round(d0 + DRIVEWAY_WIDTH, 2)))
+
+    @staticmethod
+    def crossing_zone(c: float) -> tuple[float, float]:
+        """The s range of a crossing and its stop-line areas on both sides."""
+        half = CROSSING_WIDTH / 2 + STOP_GAP + STOP_DEPTH
+        return c - half, c + half
 
 
 @dataclass
@@ -161,8 +236,14 @@ class Scene:
     description: str
     location: str
     sun: np.ndarray  # unit vector towards the sun, global frame
-    map_origin: tuple[float, float] = (0.0, 0.0)
-    map_size_px: tuple[int, int] = (0, 0)  # (width, height) of the map PNG, 0.1 m per pixel
+    street: Street | None = None
+    offset: tuple[float, float] = (0.0, 0.0)  # where ``place`` moved the scene in its location's frame
+
+    def place(self, offset: tuple[float, float]) -> None:
+        """Move the whole scene (road, hence ego and objects, and clutter) by ``offset``."""
+        self.road.shift(*offset)
+        self.reflectors[:, :2] += offset
+        self.offset = (self.offset[0] + offset[0], self.offset[1] + offset[1])
 
     # ------------------------------------------------------------------ ego
     def ego_pose(self, t: float) -> np.ndarray:
@@ -445,10 +526,13 @@ def generate_scene(index: int, seed: int, n_samples: int, n_objects: int, forced
     night, rain = u < 0.15, 0.15 <= u < 0.3
     sun_az, sun_el = rng.uniform(-np.pi, np.pi), np.radians(rng.uniform(25.0, 65.0))
     sun = np.array([np.cos(sun_el) * np.cos(sun_az), np.cos(sun_el) * np.sin(sun_az), np.sin(sun_el)])
-    location = ("boston-seaport", "singapore-onenorth", "singapore-queenstown", "singapore-hollandvillage")[index % 4]
-    scene = Scene(index, f"scene-{index + 1:04d}", seed, road, ego, objects, reflectors, night, rain, "", location, sun)
+    location = LOCATIONS[(index // SCENES_PER_LOCATION_RUN) % len(LOCATIONS)]
+    # The street's features draw from their own generator: the objects, clutter and weather
+    # above are those of worlds made before the map existed.
+    street = Street.plan(np.random.default_rng([seed, index, 0x57EE7]), road, -25.0, s_end + 35.0)
+    scene = Scene(index, f"scene-{index + 1:04d}", seed, road, ego, objects, reflectors, night, rain, "", location, sun,
+                  street)
     scene.description = describe(scene, rng)
-    _fit_map(scene)
     return scene
 
 
@@ -479,17 +563,24 @@ def describe(scene: Scene, rng) -> str:
 
 
 MAP_RESOLUTION = 0.1  # metres per pixel of the semantic-prior map PNG (the devkit's default)
-MAP_MARGIN = 25.0
+MAP_MARGIN = 25.0  # metres of verge around each scene's footprint, and between scenes
 
 
-def _fit_map(scene: Scene) -> None:
-    """Shift the scene so its road lies in the positive quadrant with a margin, as the map
-    PNG's pixel (0, H) is the global origin."""
-    poly = np.concatenate([scene.road.band_polygon(PAVEMENTS[0][0] - 6, PAVEMENTS[1][1] + 6)])
-    lo = poly.min(0)
-    hi = poly.max(0)
-    offset = MAP_MARGIN - lo  # global coordinates stay positive, inside the map
-    scene.road.shift(*offset)
-    scene.reflectors[:, :2] += offset
-    size = hi - lo + 2 * MAP_MARGIN
-    scene.map_size_px = (int(np.ceil(size[0] / MAP_RESOLUTION)), int(np.ceil(size[1] / MAP_RESOLUTION)))
+def place_apart(locations: list[str], footprints: list[tuple[np.ndarray, np.ndarray]]) -> list[tuple[float, float]]:
+    """Offsets (whole metres) that put each scene's footprint (lo, hi corners of its map
+    geometry) in the positive quadrant of its location's frame, the scenes of one location in
+    rows side by side, ``MAP_MARGIN`` apart, so their maps never overlap."""
+    offsets: list[tuple[float, float]] = [(0.0, 0.0)] * len(locations)
+    for loc in dict.fromkeys(locations):
+        members = [i for i, name in enumerate(locations) if name == loc]
+        per_row = int(np.ceil(np.sqrt(len(members))))
+        y = MAP_MARGIN
+        for r in range(0, len(members), per_row):
+            row = members[r:r + per_row]
+            x = MAP_MARGIN
+            for i in row:
+                lo, hi = footprints[i]
+                offsets[i] = (float(np.ceil(x - lo[0])), float(np.ceil(y - lo[1])))
+                x = offsets[i][0] + hi[0] + MAP_MARGIN
+            y = max(offsets[i][1] + footprints[i][1][1] for i in row) + MAP_MARGIN
+    return offsets
