@@ -2,8 +2,9 @@
 
 Each image is rendered from the 3D scene at the camera's own timestamp and ego pose:
 sky, a textured ground plane (asphalt, paint, pavement, car park, verge: the ground raster
-painted from the scene's street map, with distance haze), then every object as shaded box faces with a per-pixel z-buffer
-(the depth of a face at a pixel comes from its plane, so occlusion is exact for boxes).
+painted from the scene's street map, with distance haze), then every object as shaded box
+faces with a per-pixel z-buffer (the depth of a face at a pixel comes from its plane, so
+occlusion is exact for boxes).
 The z-buffer's object-id image gives each object's visible pixel count; the count of its
 own silhouette (rendered alone) is the denominator of its visible fraction.
 """
@@ -37,9 +38,11 @@ _FACES = (
 
 GROUND_OFFROAD, GROUND_ROAD, GROUND_PAVEMENT, GROUND_MARKING, GROUND_YELLOW, GROUND_CARPARK = 0, 1, 2, 3, 4, 5
 # verge (grass, also the median islands), asphalt, pavement, white paint, yellow paint, car-park paving
-_GROUND_RGB = np.array([[96, 112, 72], [78, 78, 82], [168, 156, 132], [215, 215, 210], [205, 175, 60],
+GROUND_RGB = np.array([[96, 112, 72], [78, 78, 82], [168, 156, 132], [215, 215, 210], [205, 175, 60],
                         [128, 98, 84]], dtype=np.float32)
 _PAINT_CLASS = {S.MARKING: GROUND_MARKING, S.YELLOW: GROUND_YELLOW}
+# The image's final levels, out = alpha * rendered + beta (saturating): night darkens, rain greys.
+NIGHT_LEVELS, RAIN_LEVELS, DAY_LEVELS = (0.32, 6.0), (0.75, 35.0), (1.0, 0.0)
 
 
 # ---------------------------------------------------------------------- ground raster
@@ -155,7 +158,7 @@ def _background(scene: W.Scene, raster: GroundRaster, cam: Camera, cam_to_global
     img[:] = horizon + (sky_top - horizon) * np.sqrt(elev)
     xs, ys = px[hits], py[hits]
     cls = raster.lookup(xs, ys)
-    col = _GROUND_RGB[cls]
+    col = GROUND_RGB[cls]
     tex = 0.6 * _texture(xs, ys, 0.4) + 0.4 * _texture(xs + 0.13, ys + 0.29, 1.7)
     col = col * (1.0 + 0.07 * tex)[:, None]
     haze = (1.0 - np.exp(-dist[hits] / 220.0))[:, None]
@@ -290,7 +293,7 @@ def render_camera(scene: W.Scene, raster: GroundRaster, cam: Camera, ego_to_glob
     img += noise
     if scene.rain:
         img = cv2.blur(img, (3, 3))
-    alpha, beta = (0.32, 6.0) if scene.night else (0.75, 35.0) if scene.rain else (1.0, 0.0)
+    alpha, beta = NIGHT_LEVELS if scene.night else RAIN_LEVELS if scene.rain else DAY_LEVELS
     out = cv2.convertScaleAbs(img, alpha=alpha, beta=beta)  # saturating cast to uint8
     return CameraRender(out, own, vis.astype(np.int64))
 
