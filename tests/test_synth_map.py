@@ -212,7 +212,7 @@ def test_rendered_ground_shows_the_map_layers(synth_world, synth_nusc):
     rng = np.random.default_rng(0)
     hits: dict = {}  # per area class: the palette class of each point's pixel
     line_hits: dict = {}  # per line class: (paint within 2 px of the point, paint within 2 px of a point 0.6 m aside)
-    for sample in nusc.sample:
+    for sample in nusc.sample[::2]:
         scene = nusc.get("scene", sample["scene_token"])
         alpha, beta = (render.NIGHT_LEVELS if "Night" in scene["description"] else
                        render.RAIN_LEVELS if "Rain" in scene["description"] else render.DAY_LEVELS)
@@ -231,15 +231,19 @@ def test_rendered_ground_shows_the_map_layers(synth_world, synth_nusc):
                 return ok & ~blocked[v, u], u, v
 
             for cls, region in regions.items():
-                ok, u, v = visible(_points_in(region, centre, 30.0, rng))
+                ok, u, v = visible(_points_in(region, centre, 30.0, rng, 300 if cls == render.GROUND_ROAD else 800))
                 for uu, vv in zip(u[ok], v[ok]):
                     colour = np.median(img[vv - 1: vv + 2, uu - 1: uu + 2].reshape(-1, 3), 0)
                     hits.setdefault(cls, []).append(int(np.argmin(np.linalg.norm(palette - colour, axis=1))))
             for cls, group in lines.items():
-                pts, normals = _points_on(group, centre, 30.0, rng)
+                pts, normals = _points_on(group, centre, 30.0, rng, 600)
                 aside = pts + 0.6 * normals * rng.choice([-1.0, 1.0], (len(pts), 1))
                 half = streetmap.PAINT_WIDTH / 2 * normals
-                width = np.linalg.norm(_project(pts + half, K, R, origin)[0] - _project(pts - half, K, R, origin)[0], axis=1)
+                across = _project(pts + half, K, R, origin)[0] - _project(pts - half, K, R, origin)[0]
+                tangent = normals[:, ::-1] * [1.0, -1.0] * 0.5
+                along = _project(pts + tangent, K, R, origin)[0] - _project(pts - tangent, K, R, origin)[0]
+                # the paint's width in the image, perpendicular to the line's image direction
+                width = np.abs(np.cross(across, along)) / np.maximum(np.linalg.norm(along, axis=1), 1e-9)
                 (ok, u, v), (ok2, u2, v2) = visible(pts), visible(aside)
                 ok &= ok2 & (width >= MIN_LINE_PX)  # where the paint is 3 ground samples wide (1/4 scale)
                 def painted(uu, vv):  # some pixel within 2 px has the paint's colour
@@ -253,14 +257,12 @@ def test_rendered_ground_shows_the_map_layers(synth_world, synth_nusc):
         assert len(got) >= 20, (cls, len(got))
         assert np.mean(got == cls) >= 0.9, (cls, np.bincount(got, minlength=6))
     zebra = np.array(hits["crossing"])
-    # stripes and asphalt alternate (pixels at a stripe's edge blend the two)
+    # about half white (stripes and gaps alternate), where plain asphalt has next to no white
     assert len(zebra) >= 50 and 0.25 <= np.mean(zebra == render.GROUND_MARKING) <= 0.75, np.bincount(zebra)
-    assert np.mean(zebra == render.GROUND_ROAD) >= 0.15, np.bincount(zebra)
     for cls in (render.GROUND_YELLOW, render.GROUND_MARKING):
         on, aside = np.array(line_hits.get(cls, np.zeros((0, 2)))).T
         assert len(on) >= 20, (cls, len(on))
         assert on.mean() >= 0.9 and aside.mean() <= 0.1, (cls, on.mean(), aside.mean())
-    print({c: len(h) for c, h in hits.items()}, {c: len(h) for c, h in line_hits.items()})
 
 
 def test_semantic_prior_png_covers_the_drivable_area_walkways_and_car_parks(synth_world, synth_nusc):

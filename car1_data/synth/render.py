@@ -49,9 +49,10 @@ NIGHT_LEVELS, RAIN_LEVELS, DAY_LEVELS = (0.32, 6.0), (0.75, 35.0), (1.0, 0.0)
 
 @dataclass
 class GroundRaster:
-    """Ground classes on a grid aligned with the map PNG's: pixel (row, col) covers global x in
-    [x0 + col r, x0 + (col+1) r) and y in [y0 + (H-row-1) r, y0 + (H-row) r), the devkit's
-    MapMask convention shifted by the origin (x0, y0) (whole metres)."""
+    """Ground classes on a grid aligned with the map PNG's: pixel (row, col) is centred at global
+    (x0 + col r, y0 + (H - row) r), the devkit's MapMask convention (it rounds x / r and
+    H - y / r) shifted by the origin (x0, y0) (whole metres), and cv2's (fillPoly fills the
+    pixels whose centres are inside)."""
 
     classes: np.ndarray  # (H, W) uint8
     resolution: float
@@ -59,8 +60,8 @@ class GroundRaster:
 
     def lookup(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         H, Wd = self.classes.shape
-        col = np.floor((x - self.origin[0]) / self.resolution).astype(np.int64)
-        row = H - 1 - np.floor((y - self.origin[1]) / self.resolution).astype(np.int64)
+        col = np.round((x - self.origin[0]) / self.resolution).astype(np.int64)
+        row = np.round(H - (y - self.origin[1]) / self.resolution).astype(np.int64)
         inside = (col >= 0) & (col < Wd) & (row >= 0) & (row < H)
         out = np.zeros(x.shape, dtype=np.uint8)
         out[inside] = self.classes[row[inside], col[inside]]
