@@ -52,7 +52,7 @@ class _Writer:
         self.out, self.tok = out, tok
 
     def nodes(self, xy: np.ndarray) -> list[str]:
-        tokens = [self.tok() for _ in range(len(xy))]
+        tokens = self.tok.many(len(xy))
         self.out["node"].extend({"token": t, "x": float(x), "y": float(y)} for t, (x, y) in zip(tokens, xy))
         return tokens
 
@@ -133,5 +133,5 @@ def write_expansion(path: Path, expansion: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w") as f:
-        json.dump(expansion, f, separators=(",", ":"))
+        f.write(json.dumps(expansion, separators=(",", ":")))  # dumps: the C encoder (dump streams in Python)
     os.replace(tmp, path)

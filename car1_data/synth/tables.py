@@ -31,6 +31,11 @@ class Tokens:
     def __call__(self) -> str:
         return self.rng.bytes(16).hex()
 
+    def many(self, n: int) -> list[str]:
+        """``n`` tokens in one draw (map nodes come by the thousand)."""
+        h = self.rng.bytes(16 * n).hex()
+        return [h[32 * i: 32 * (i + 1)] for i in range(n)]
+
 
 def sensor_records() -> list[dict]:
     return [{"token": fixed_token("sensor", ch), "channel": ch, "modality": mod} for ch, mod in SENSOR_CHANNELS]
