@@ -1,7 +1,8 @@
 """``car1 demo``: the whole pipeline on an embedded default, on CPU, in a few minutes.
 
-synthesise a small world -> prepare train and val stores -> train the tiny preset ->
-evaluate on the held-out scenes -> print the IoU table and where the pictures are.
+synthesise a small world (with its map expansion) -> prepare train and val stores (with the map
+layers) -> train the tiny preset (``--task``: vehicles, the map, or both) -> evaluate on the
+held-out scenes -> print the IoU tables and where the pictures are.
 """
 from __future__ import annotations
 
@@ -27,6 +28,7 @@ def demo(
     samples: int = typer.Option(12, "--samples", help="Key frames per scene."),
     epochs: int = typer.Option(4, "--epochs", help="Training epochs of the tiny preset."),
     mode: str = typer.Option("fusion", "--mode", help="fusion, camera or radar."),
+    task: str = typer.Option("vehicle", "--task", help="vehicle, map or multitask (vehicles and the map layers the synthetic world's map expansion gives)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the world, the model and the augmentations."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Start again in a non-empty --out."),
 ) -> None:
@@ -58,10 +60,11 @@ def demo(
     for summary in summaries:
         print("      " + summary.line())
 
-    print(f"[3/4] training the tiny preset ({mode}) for {epochs} epochs on CPU ...")
+    print(f"[3/4] training the tiny preset ({mode}, task {task}) for {epochs} epochs on CPU ...")
     result = train(TrainConfig(cache=str(out / "cache"), out=str(out / "run"), preset="tiny", mode=mode, epochs=epochs,
                                batch_size=2, effective_batch=4, lr=1e-3, workers=1, seed=seed, input_scale=0.4,
-                               label_protocol="exact"))  # the figures README and benchmarks quote are on exact labels
+                               label_protocol="exact",  # the figures README and benchmarks quote are on exact labels
+                               task=task))
 
     print("[4/4] evaluating on the held-out scene ...")
     results = evaluate(Path(result["out"]) / "best.pt", out / "cache" / "val.zarr", workers=1,
@@ -76,5 +79,7 @@ def demo(
     print(f"  {sample_png}  (a prepared sample: 6 cameras, BEV labels, radar)")
     print(f"  {out / 'predictions.png'}  (predictions against ground truth: the held-out scene's first key frame, "
           "1 radar sweep, beside a sample with full radar history, each titled with its sweep count)")
+    if results.get("map_gallery"):
+        print(f"  {results['map_gallery']}  (map layers: predicted against true, per class)")
     print(f"  {Path(result['out']) / 'curves.png'}  (training curves)")
     print(f"results: {out / 'eval.json'}; checkpoint: {Path(result['out']) / 'best.pt'}")

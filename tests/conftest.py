@@ -139,13 +139,15 @@ def source_nusc(source, request):
     return request.getfixturevalue(f"{source.name}_nusc")
 
 
-def prepare_train_cache(out: Path, dataroot: Path, version: str, train_split: str, val_split: str) -> Path:
-    """train.zarr and val.zarr (6 samples each, 1 radar sweep) of two splits with different scenes."""
+def prepare_train_cache(out: Path, dataroot: Path, version: str, train_split: str, val_split: str,
+                        map_layers: str = "auto", limit: int = 6) -> Path:
+    """train.zarr and val.zarr (``limit`` samples each, 1 radar sweep) of two splits with different
+    scenes; the map layers where the dataroot has its map expansion (``map_layers`` auto)."""
     from car1_data.store.prepare import PrepareOptions, prepare
 
     for name, split in (("train", train_split), ("val", val_split)):
         prepare(PrepareOptions(dataroot=str(dataroot), version=version, split=split, out=str(out / "prepared"),
-                               radar_sweeps=1, limit=6, workers=1, progress=False))
+                               radar_sweeps=1, limit=limit, workers=1, progress=False, map=map_layers))
         os.rename(out / "prepared" / f"{split}.zarr", out / f"{name}.zarr")
     return out
 
@@ -153,9 +155,17 @@ def prepare_train_cache(out: Path, dataroot: Path, version: str, train_split: st
 @pytest.fixture(scope="session")
 def train_cache(synth_world, tmp_path_factory) -> Path:
     """The cache of the training, evaluation and store tests: train.zarr (scene-5001) and
-    val.zarr (scene-5002) of ``synth_world``, 6 samples each, 1 radar sweep."""
+    val.zarr (scene-5002) of ``synth_world``, 6 samples each, 1 radar sweep, with the map layers
+    of its map expansion."""
     return prepare_train_cache(tmp_path_factory.mktemp("cache"), synth_world.dataroot, synth_world.version,
                                "train", "val")
+
+
+@pytest.fixture(scope="session")
+def no_map_cache(synth_world, tmp_path_factory) -> Path:
+    """train_cache's splits prepared with --map off (2 samples each): a store without map layers."""
+    return prepare_train_cache(tmp_path_factory.mktemp("no_map_cache"), synth_world.dataroot, synth_world.version,
+                               "train", "val", map_layers="off", limit=2)
 
 
 @pytest.fixture(scope="session")

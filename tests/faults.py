@@ -124,11 +124,6 @@ def install(spec: dict) -> Callable[[], None]:
 
     patch(torch.nn.utils, "clip_grad_norm_", clip_grad_norm_)
 
-    if spec.get("fixture_maps"):  # samples carry test-fixture map layers (tests/map_fixtures.py)
-        from tests.map_fixtures import FixtureMapDataset
-
-        patch(train, "Car1Dataset", FixtureMapDataset)
-
     if spec.get("drop_path"):
         from car1_model.network.layers import DropPath
 

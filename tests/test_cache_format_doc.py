@@ -77,7 +77,7 @@ def test_every_store_array_is_documented_and_vice_versa(small_store):
 
     meta = read_car1_attrs(small_store)
     capacities = (meta["radar"]["capacity"], meta["boxes"]["capacity"], meta["jpeg_capacity"])
-    base = {s.name for s in store_arrays(*capacities)}  # this store has no map layers (tests/test_store_map.py's have)
+    base = {s.name for s in store_arrays(*capacities)}  # a store without map layers (tests/test_store_map.py has its own)
     specs = {s.name: s for s in store_arrays(*capacities, MapCapacity())}
     group = zarr.open_group(str(small_store), mode="r")
     in_store = {name for name, node in group.members(max_depth=None) if isinstance(node, zarr.Array)}
@@ -85,14 +85,14 @@ def test_every_store_array_is_documented_and_vice_versa(small_store):
     assert set(documented) == set(specs), (
         f"undocumented: {sorted(set(specs) - set(documented))}; documented but not in store_arrays: "
         f"{sorted(set(documented) - set(specs))}")
-    assert in_store == base and base < set(specs)
+    assert in_store == (set(specs) if meta["map"] else base) and base < set(specs)
     for name, (dtype, shape, dims, units, frame) in documented.items():
         spec = specs[name]
         assert dtype == spec.dtype, f"{name}: doc says {dtype}, store has {spec.dtype}"
         sizes = [d for d in shape.strip("()").split(",") if d.strip()]
         assert len(sizes) == 1 + len(spec.sample_shape), f"{name}: doc shape {shape}"
         assert tuple(d.strip() for d in dims.split(",")) == spec.dims and units == spec.units and frame == spec.frame, name
-        if name not in base:
+        if name not in in_store:
             continue
         assert group[name].ndim == len(sizes)
         attrs = group[name].attrs

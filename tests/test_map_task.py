@@ -1,11 +1,7 @@
 """The map task (issue 25): heads per task, configs from before the task, the map losses against
 hand computations and torchvision, MapIoU against a naive count, and train / resume / eval of a
-multitask run.
-
-Until prepared stores carry the map layers, the end-to-end tests wrap the dataset in
-tests/map_fixtures.py's ``FixtureMapDataset``: a TEST FIXTURE whose samples carry map layers
-derived from the sample's own vehicle targets (so they sit at the augmented pose, as the real
-ones will).
+multitask run on the map layers car1 prepare stores from the synthetic world's map expansion
+(tests/conftest.py's train_cache).
 """
 from __future__ import annotations
 
@@ -27,7 +23,6 @@ from car1_model.network.synthetic import synthetic_batch
 from car1_model.training.losses import car1_loss, map_loss, task_loss
 from car1_model.training.metrics import MAP_THRESHOLDS, MapIoU, distance_band_masks
 from car1_model.training.train import TrainConfig, train
-from tests.map_fixtures import FixtureMapDataset
 
 
 # --------------------------------------------------------------------------- network
@@ -209,11 +204,6 @@ def test_map_iou_equals_a_naive_count_and_merges_like_one_pass():
 # --------------------------------------------------------------------------- training and eval
 
 
-@pytest.fixture
-def fixture_maps(monkeypatch):
-    monkeypatch.setattr("car1_model.training.train.Car1Dataset", FixtureMapDataset)
-
-
 def _config(cache: Path, out: Path, **kw) -> TrainConfig:
     base = dict(cache=str(cache), out=str(out), preset="tiny", mode="radar", task="multitask", epochs=1, batch_size=1,
                 effective_batch=1, workers=0, limit_train=2, limit_val=2, input_scale=0.2, progress=False, seed=3,
@@ -230,7 +220,7 @@ def _cli(cache: Path, out: Path) -> list[str]:
     return [sys.executable, "-m", "cli", "train", *[str(x) for kv in args.items() for x in kv]]
 
 
-def test_multitask_trains_resumes_exactly_after_kill_9_and_evaluates(train_cache, tmp_path, one_thread, fixture_maps):
+def test_multitask_trains_resumes_exactly_after_kill_9_and_evaluates(train_cache, tmp_path, one_thread):
     """Three steps of --task multitask: map parts in every train row, both figures in the val row,
     best.pt by vehicle IoU; the same run killed (kill -9) after step 2 and run again continues
     from its last.pt and ends with the weights and rows of the uninterrupted run, bit for bit;
@@ -251,7 +241,7 @@ def test_multitask_trains_resumes_exactly_after_kill_9_and_evaluates(train_cache
     assert written["run_identity"]["task"] == "multitask" and written["model"]["task"] == "multitask"
 
     run = tmp_path / "resumed"
-    env = faults.subprocess_env(tmp_path, REPO, {"fixture_maps": True})
+    env = faults.subprocess_env(tmp_path, REPO, {})
     kill_9_at_step(_cli(train_cache, run), env, run, 2)
     done = subprocess.run(_cli(train_cache, run), env=env, capture_output=True, text=True, timeout=TIMEOUT)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -293,8 +283,7 @@ def test_multitask_trains_resumes_exactly_after_kill_9_and_evaluates(train_cache
     assert "mean (mIoU)" in ran.output and (tmp_path / "cli_map.png").is_file() and "map gallery:" in ran.output
 
 
-def test_map_run_keeps_best_by_miou_and_a_vehicle_checkpoint_refuses_map_labels(train_cache, tmp_path, one_thread,
-                                                                                fixture_maps):
+def test_map_run_keeps_best_by_miou_and_a_vehicle_checkpoint_refuses_map_labels(train_cache, tmp_path, one_thread):
     from car1_model.training.evaluate import evaluate, format_table
 
     result = train(_config(train_cache, tmp_path / "map", task="map", map_loss="focal", max_steps=1))
@@ -314,17 +303,18 @@ def test_map_run_keeps_best_by_miou_and_a_vehicle_checkpoint_refuses_map_labels(
                  map_labels="bevfusion")
 
 
-def test_map_task_refused_on_a_store_without_map_layers_and_map_options_without_a_map_task(train_cache, tmp_path):
-    """The fixture stores hold no map layers (yet): one line naming the store and the prepare
-    option, nothing written. --map-labels / --map-loss need a map task."""
+def test_map_task_refused_on_a_store_without_map_layers_and_map_options_without_a_map_task(train_cache, no_map_cache,
+                                                                                          tmp_path):
+    """A store prepared with --map off: one line naming the store and the prepare option, nothing
+    written. --map-labels / --map-loss need a map task."""
     with pytest.raises(Car1InputError, match=r"train\.zarr: this store has no map layers.*car1 prepare --map on"):
-        train(_config(train_cache, tmp_path / "run", task="map"))
+        train(_config(no_map_cache, tmp_path / "run", task="map"))
     assert not (tmp_path / "run").exists()
     from typer.testing import CliRunner
 
     from cli.main import app
 
-    refused = CliRunner().invoke(app, ["train", "--cache", str(train_cache), "--out", str(tmp_path / "cli"), "--preset",
+    refused = CliRunner().invoke(app, ["train", "--cache", str(no_map_cache), "--out", str(tmp_path / "cli"), "--preset",
                                        "tiny", "--task", "multitask", "--workers", "0"])
     assert refused.exit_code == 2 and "has no map layers" in refused.output and "car1 prepare --map on" in refused.output
     assert not (tmp_path / "cli").exists()
@@ -360,7 +350,7 @@ def test_an_old_run_folder_resumes_as_vehicle_and_refuses_a_map_task_by_name(tmp
     assert asdict(run_settings(cfg, None))["map_labels"] is None
 
 
-def test_ddp_validation_adds_every_ranks_map_counts(train_cache, tmp_path, one_thread, fixture_maps):
+def test_ddp_validation_adds_every_ranks_map_counts(train_cache, tmp_path, one_thread):
     """2 ranks (gloo) validate 3 samples unevenly (2 + 1): the val row's map and vehicle figures
     are those of one process evaluating the same checkpoint on all 3 (counts are integers, so
     equal exactly)."""
@@ -371,7 +361,7 @@ def test_ddp_validation_adds_every_ranks_map_counts(train_cache, tmp_path, one_t
     run = tmp_path / "ddp"
     command = [*_cli(train_cache, run), "--nproc-per-node", "2", "--limit-train", "2", "--effective-batch", "2",
                "--limit-val", "3", "--sync-bn", "none"]
-    done = subprocess.run(command, env=faults.subprocess_env(tmp_path, REPO, {"fixture_maps": True}),
+    done = subprocess.run(command, env=faults.subprocess_env(tmp_path, REPO, {}),
                           capture_output=True, text=True, timeout=TIMEOUT)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "2 process(es)" in done.stdout

@@ -221,9 +221,9 @@ def test_unaugmented_samples_read_the_stored_layers(map_store):
     assert "map_200" not in Car1Dataset(map_store, augment=False)[2]
 
 
-def test_a_store_without_maps_is_refused_naming_the_fix(train_cache):
+def test_a_store_without_maps_is_refused_naming_the_fix(no_map_cache):
     with pytest.raises(Car1InputError, match="no map layers.*--map on"):
-        Car1Dataset(train_cache / "train.zarr", map_protocol="bevfusion")
+        Car1Dataset(no_map_cache / "train.zarr", map_protocol="bevfusion")
 
 
 def test_an_augmentation_beyond_the_stored_geometry_is_refused(map_store):
