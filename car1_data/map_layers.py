@@ -390,8 +390,8 @@ def rasterise_bevfusion(local: LocalMap, view: MapView, grid: BevGrid) -> np.nda
     ring_points = np.split(points, np.cumsum(np.bincount(ring_of_coord, minlength=len(rings)))[:-1])
     is_exterior = np.append(True, ring_part[1:] != ring_part[:-1])
     ring_piece = part_piece[~line_part][ring_part]
-    starts = np.flatnonzero(np.append(True, ring_piece[1:] != ring_piece[:-1]))
-    for lo, hi in zip(starts, np.append(starts[1:], len(rings))):
+    starts = np.flatnonzero(np.append(True, ring_piece[1:] != ring_piece[:-1])) if len(rings) else np.empty(0, np.int64)
+    for lo, hi in zip(starts, np.append(starts[1:], len(rings))):  # none when only dividers reach the patch
         mask = canvas[_LAYER_CLASS[polygon_layers[ring_piece[lo]]]]
         cv2.fillPoly(mask, [ring_points[r] for r in range(lo, hi) if is_exterior[r]], 1)
         holes = [ring_points[r] for r in range(lo, hi) if not is_exterior[r]]

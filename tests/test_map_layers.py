@@ -324,3 +324,22 @@ def test_an_invalid_drivable_area_polygon_is_named_where_it_cannot_be_clipped(tm
     message = str(info.value)
     assert str(path) in message and f"drivable_area record {bow_tie}" in message and "\n" not in message
     assert local_map(expansion, 105.0, 0.0, 20.0).num_rings == 1  # samples away from it are fine
+
+
+def test_a_view_that_only_dividers_reach(tmp_path):
+    """No polygon meets the patch, a divider crosses it: the divider drawn, nothing else (this
+    once indexed an empty ring list), and the devkit (patched as above) agrees when installed."""
+    from tests.map_crafting import MapBuilder
+
+    builder = MapBuilder()
+    builder.drivable_area([(np.array([[0.0, 0.0], [20.0, 0.0], [20.0, 20.0], [0.0, 20.0]]), [])])  # far away
+    builder.divider("lane_divider", np.array([[900.0, 1000.0], [1100.0, 1010.0]]))
+    builder.write(tmp_path)
+    expansion = read_map_expansion(tmp_path, "boston-seaport")
+    view = MapView(1000.0, 1000.0, 0.3)
+    local = local_map(expansion, view.x, view.y, REACH)
+    for grid in GRIDS:
+        masks = rasterise_bevfusion(local, view, grid)
+        assert masks[MAP_CLASSES.index("divider")].any() and not masks[:5].any()
+        exact = rasterise_exact(local, view, grid)
+        assert exact[MAP_CLASSES.index("divider")].any() and not exact[:5].any()

@@ -55,7 +55,11 @@ def map_world(synth_world, tmp_path_factory):
     for location, xy in sorted(ego_positions(synth_world.dataroot, synth_world.version).items()):
         while True:  # random star polygons may cross themselves: a drivable area must not (prepare refuses it)
             seed += 1
-            builder = random_map(np.random.default_rng(seed), centre=xy.mean(axis=0), radius=120.0)
+            # about the location's scenes (they lie apart), as dense as the tests' random map
+            centre = xy.mean(axis=0)
+            radius = float(np.linalg.norm(xy - centre, axis=1).max()) + 80.0
+            builder = random_map(np.random.default_rng(seed), centre=centre, radius=radius,
+                                 scale=max(1, round((radius / 110.0) ** 2)))
             if drivable_areas_valid(builder.doc):
                 break
         builder.write(root, location)
@@ -231,12 +235,21 @@ def test_an_augmentation_beyond_the_stored_geometry_is_refused(map_store):
         Car1Dataset(map_store, augment=True, map_protocol="exact", bev_aug=BevAugConfig(scale_range=(0.5, 1.0)))
 
 
-def test_map_auto_without_files_prepares_no_map(synth_world, tmp_path):
-    out = tmp_path / "out"
-    prepare(PrepareOptions(dataroot=str(synth_world.dataroot), version=synth_world.version, split="all", out=str(out),
-                           workers=1, limit=4, samples_per_shard=4, progress=False, image_scale=0.25))
-    meta = read_car1_attrs(out / "all.zarr")
+def test_map_auto_without_files_prepares_no_map_and_with_them_stores_them(synth_world, tmp_path, capsys):
+    root = tmp_path / "world"  # synth_world without its maps/ folder
+    root.mkdir()
+    for entry in synth_world.dataroot.iterdir():
+        if entry.name != "maps":
+            (root / entry.name).symlink_to(entry)
+    for dataroot, name in ((root, "without"), (synth_world.dataroot, "with")):
+        prepare(PrepareOptions(dataroot=str(dataroot), version=synth_world.version, split="all", out=str(tmp_path / name),
+                               workers=1, limit=4, samples_per_shard=4, image_scale=0.25))
+    said = capsys.readouterr()
+    assert "map layers: not stored (--map auto)" in said.out + said.err and "boston-seaport.json missing" in said.out + said.err
+    meta = read_car1_attrs(tmp_path / "without" / "all.zarr")
     assert meta["map"] is None and "map" not in meta["options"]
+    meta = read_car1_attrs(tmp_path / "with" / "all.zarr")
+    assert meta["map"]["files"] and meta["options"]["map"] is True
 
 
 @pytest.mark.parametrize("damage", ["missing", "truncated"])
@@ -263,19 +276,23 @@ def test_map_on_with_a_bad_file_names_it_and_writes_nothing(map_world, synth_wor
 
 
 def test_a_broken_record_with_several_workers_is_named(synth_world, tmp_path):
-    """A self-crossing drivable area (GEOS cannot clip it) met in a worker process: one line naming
-    the file and record, exit 2. (Before SampleError pickled with both arguments, the parent
-    could not rebuild it and reported a dead worker instead.)"""
+    """A self-crossing drivable area (a bow-tie: GEOS cannot clip it where a sample's square edge
+    crosses it) met in a worker process: one line naming the file and record, exit 2. (Before
+    SampleError pickled with both arguments, the parent could not rebuild it and reported a dead
+    worker instead.)"""
+    from car1_data.store.prepare_map import stored_map_half_size
+    from tests.map_crafting import MapBuilder
+
     root = tmp_path / "world"
     root.mkdir()
     for entry in synth_world.dataroot.iterdir():
-        (root / entry.name).symlink_to(entry)
-    positions = ego_positions(synth_world.dataroot, synth_world.version)
-    builder = random_map(np.random.default_rng(100), centre=np.mean([xy.mean(axis=0) for xy in positions.values()], axis=0),
-                         radius=120.0)
-    assert not drivable_areas_valid(builder.doc)  # seed 100 draws one self-crossing drivable polygon
-    for location, xy in positions.items():
-        builder = random_map(np.random.default_rng(100), centre=xy.mean(axis=0), radius=120.0)
+        if entry.name != "maps":
+            (root / entry.name).symlink_to(entry)
+    edge = stored_map_half_size()
+    for location, xy in ego_positions(synth_world.dataroot, synth_world.version).items():
+        builder = MapBuilder()
+        x, y = xy[0] + np.array([edge - 6.0, -4.5])  # straddles the first sample's square's right edge
+        builder.drivable_area([([(x, y), (x + 12.0, y + 9.0), (x + 12.0, y), (x, y + 9.0)], [])])
         builder.write(root, location)
     result = subprocess.run([sys.executable, "-m", "cli", "prepare", "--dataroot", str(root), "--version",
                              synth_world.version, "--split", "all", "--out", str(tmp_path / "out"), "--map", "on",
@@ -284,7 +301,7 @@ def test_a_broken_record_with_several_workers_is_named(synth_world, tmp_path):
     assert result.returncode == 2, result.stderr
     last = result.stderr.strip().splitlines()[-1]
     assert "drivable_area record" in last and "cannot be clipped" in last and "expansion" in last, last
-    assert "Traceback" not in result.stderr
+    assert "Traceback" not in result.stderr and "worker process died" not in result.stderr
 
 
 def test_inspect_verifies_a_store_with_map_layers(map_store):
