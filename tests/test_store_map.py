@@ -311,3 +311,21 @@ def test_inspect_verifies_a_store_with_map_layers(map_store):
     line = next(ln for ln in result.stdout.splitlines() if ln.startswith("map layers:"))
     assert "drivable_area" in line and "bevfusion, exact" in line and ("boston-seaport" in line or "singapore" in line)
     assert "FAILED" not in result.stdout
+
+
+def test_augmented_map_layers_stay_under_the_augmented_vehicles(train_cache):
+    """End to end on the synthetic world's own map (train_cache): the street's vehicles stand on
+    its drivable area, in every augmented sample as in the stored one (labels, images and map
+    moved by the same M); the map turned a quarter turn would put most of them off it."""
+    for augment in (False, True):
+        dataset = Car1Dataset(train_cache / "train.zarr", augment=augment, map_protocol="bevfusion", image_dtype="uint8",
+                              seed=1)
+        on = off = quarter = 0
+        for index in range(len(dataset)):
+            sample = dataset[(0, index)]
+            vehicles = sample["target_200"][0] > 0.5
+            drivable = sample["map_200"][MAP_CLASSES.index("drivable_area")] > 0
+            on, off = on + (vehicles & drivable).sum(), off + (vehicles & ~drivable).sum()
+            quarter += (vehicles & np.rot90(drivable)).sum()
+        assert on > 200 and on / (on + off) > 0.97, (augment, on, off)
+        assert quarter / (on + off) < 0.6, (augment, quarter)
