@@ -26,12 +26,13 @@ import numpy as np
 from bench.report import machine_line, publish
 
 
-def build_store(root: Path, samples: int) -> Path:
-    from car1_data.store.prepare import PrepareOptions, prepare
-    from car1_data.synth import SynthConfig, generate_world
+def world_with_city_map(root: Path, config) -> Path:
+    """A synthetic world (``generate_world(root / "world", config)``) with a map expansion of real
+    density (tests/map_crafting.write_city_map) about its ego path, 300 m past it on every side,
+    for every location its logs name."""
+    from car1_data.synth import generate_world
     from tests.map_crafting import write_city_map
 
-    config = SynthConfig(seed=5, scenes=1, samples_per_scene=samples, objects_per_scene=40, workers=1)
     world = generate_world(root / "world", config)
     tables = {name: json.loads((world / config.version / f"{name}.json").read_text()) for name in ("log", "ego_pose")}
     xy = np.array([p["translation"][:2] for p in tables["ego_pose"]])
@@ -40,6 +41,15 @@ def build_store(root: Path, samples: int) -> Path:
     blocks = tuple(int(np.ceil(s / 140.0)) for s in span)
     for location in {log["location"] for log in tables["log"]}:
         write_city_map(world / "maps" / "expansion" / f"{location}.json", blocks, origin=tuple(lo))
+    return world
+
+
+def build_store(root: Path, samples: int) -> Path:
+    from car1_data.store.prepare import PrepareOptions, prepare
+    from car1_data.synth import SynthConfig
+
+    config = SynthConfig(seed=5, scenes=1, samples_per_scene=samples, objects_per_scene=40, workers=1)
+    world = world_with_city_map(root, config)
     prepare(PrepareOptions(dataroot=str(world), version=config.version, split="all", out=str(root / "cache"),
                            workers=1, progress=False, map="on"))
     return root / "cache" / "all.zarr"

@@ -231,12 +231,13 @@ def devkit_prepare(dataroot: Path, version: str, split: str, limit: int | None, 
 
 
 def car1_prepare(dataroot: Path, version: str, split: str, limit: int | None, sweeps: int, out: Path,
-                 missing_sweeps: str = "fail", image_format: str = "jpeg") -> dict:
+                 missing_sweeps: str = "fail", image_format: str = "jpeg", map_mode: str = "off") -> dict:
     """car1 prepare end to end in this process (one worker), timing inside it the seconds spent
-    in ``prepare_sample`` and in ``write_shard`` (which calls it, then encodes and writes)."""
+    in ``prepare_sample`` (of which ``map_rows``: the map layers) and in ``write_shard`` (which
+    calls it, then encodes and writes)."""
     import car1_data.store.prepare as prepare_module
 
-    inside = {"prepare_sample": 0.0, "write_shard": 0.0}
+    inside = {"prepare_sample": 0.0, "write_shard": 0.0, "map_rows": 0.0}
 
     def timed(name, fn):
         def call(*args, **kwargs):
@@ -247,19 +248,21 @@ def car1_prepare(dataroot: Path, version: str, split: str, limit: int | None, sw
                 inside[name] += time.process_time() - started
         return call
 
-    originals = prepare_module.prepare_sample, prepare_module.write_shard
+    originals = prepare_module.prepare_sample, prepare_module.write_shard, prepare_module.map_rows
     prepare_module.prepare_sample = timed("prepare_sample", originals[0])
     prepare_module.write_shard = timed("write_shard", originals[1])
+    prepare_module.map_rows = timed("map_rows", originals[2])
     try:
         started = time.process_time()
         (summary,) = prepare(PrepareOptions(dataroot=str(dataroot), version=version, split=split, out=str(out),
                                             limit=limit, radar_sweeps=sweeps, missing_sweeps=missing_sweeps, workers=1,
-                                            progress=False, image_format=image_format))
+                                            progress=False, image_format=image_format, map=map_mode))
         seconds = time.process_time() - started
     finally:
-        prepare_module.prepare_sample, prepare_module.write_shard = originals
+        prepare_module.prepare_sample, prepare_module.write_shard, prepare_module.map_rows = originals
     return {"samples": summary.samples, "seconds": seconds, "bytes": summary.bytes_on_disk, "path": summary.path,
-            "prepare_sample": inside["prepare_sample"], "encode_write": inside["write_shard"] - inside["prepare_sample"]}
+            "prepare_sample": inside["prepare_sample"], "encode_write": inside["write_shard"] - inside["prepare_sample"],
+            "map_rows": inside["map_rows"]}
 
 
 def fit_line(sizes, seconds) -> tuple[float, float]:

@@ -277,22 +277,41 @@ def _flipped(masks: np.ndarray, view: MapView) -> np.ndarray:
 # --------------------------------------------------------------------------- bevfusion
 
 
-def _affine(geoms: np.ndarray, a: float, b: float, d: float, e: float, xoff: float, yoff: float) -> np.ndarray:
-    """x' = a x + b y + xoff, y' = d x + e y + yoff on every coordinate, in the order of
+def _affine_coords(coords: np.ndarray, a: float, b: float, d: float, e: float, xoff: float, yoff: float) -> np.ndarray:
+    """x' = a x + b y + xoff, y' = d x + e y + yoff on (N, 2) coordinates, in the order of
     operations of shapely.affinity.affine_transform (so the same doubles come out)."""
-    def apply(coords: np.ndarray) -> np.ndarray:
-        x, y = coords.T
-        return np.stack([a * x + b * y + xoff, d * x + e * y + yoff]).T
-    return shapely.transform(geoms, apply)
+    x, y = coords.T
+    return np.stack([a * x + b * y + xoff, d * x + e * y + yoff]).T
 
 
-def _rotate_about(geoms: np.ndarray, angle_degrees: float, x0: float, y0: float) -> np.ndarray:
-    """shapely.affinity.rotate(geoms, angle_degrees, origin=(x0, y0)), its matrix built as it builds it."""
+def _affine(geoms: np.ndarray, *matrix: float) -> np.ndarray:
+    """:func:`_affine_coords` on every coordinate of ``geoms``."""
+    return shapely.transform(geoms, lambda coords: _affine_coords(coords, *matrix))
+
+
+def _rotation_about(angle_degrees: float, x0: float, y0: float) -> tuple[float, ...]:
+    """The matrix of shapely.affinity.rotate(·, angle_degrees, origin=(x0, y0)), built as it builds it."""
     angle = angle_degrees * math.pi / 180.0
     c, s = math.cos(angle), math.sin(angle)
     c = 0.0 if abs(c) < 2.5e-16 else c
     s = 0.0 if abs(s) < 2.5e-16 else s
-    return _affine(geoms, c, -s, s, c, x0 - x0 * c + y0 * s, y0 - x0 * s - y0 * c)
+    return c, -s, s, c, x0 - x0 * c + y0 * s, y0 - x0 * s - y0 * c
+
+
+def _rotate_about(geoms: np.ndarray, angle_degrees: float, x0: float, y0: float) -> np.ndarray:
+    """shapely.affinity.rotate(geoms, angle_degrees, origin=(x0, y0))."""
+    return _affine(geoms, *_rotation_about(angle_degrees, x0, y0))
+
+
+def _canvas_coords(coords: np.ndarray, view: MapView, patch: float, canvas: int) -> np.ndarray:
+    """The devkit's chain from global coordinates to canvas pixels for points inside the patch
+    (which its clips leave as they are): rotate by −angle about the centre, move to the
+    origin, shift by half the patch, scale to the canvas; the same operations as
+    :func:`_to_canvas`, so the same doubles."""
+    x, y = view.x, view.y
+    local = _affine_coords(_affine_coords(coords, *_rotation_about(-view.angle_degrees, x, y)), 1.0, 0.0, 0.0, 1.0, -x, -y)
+    shifted = _affine_coords(local, 1.0, 0.0, 0.0, 1.0, -0.0 + patch / 2.0, -0.0 + patch / 2.0)
+    return _affine_coords(shifted, canvas / patch, 0.0, 0.0, canvas / patch, 0.0, 0.0)
 
 
 def _pieces(local: LocalMap, polygon: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -323,20 +342,26 @@ def _ring_vertex_index(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return vertex_ranges(rings[:, 4], rings[:, 5])
 
 
-def _pieces_meeting(local: LocalMap, view: MapView, patch: float) -> LocalMap:
-    """The LocalMap less the pieces whose bounding box misses the rotated patch's."""
-    rings = local.rings
-    if not len(rings):
-        return local
-    idx, _ = _ring_vertex_index(rings)
-    starts = np.cumsum(rings[:, 5].astype(np.int64)) - rings[:, 5]
-    points = local.vertices[idx]
-    lo, hi = np.minimum.reduceat(points, starts), np.maximum.reduceat(points, starts)
-    reach = patch / 2.0 * (abs(math.cos(view.yaw)) + abs(math.sin(view.yaw))) + 1e-6
-    meets = (lo[:, 0] <= view.x + reach) & (hi[:, 0] >= view.x - reach) & (lo[:, 1] <= view.y + reach) & (hi[:, 1] >= view.y - reach)
-    _, piece = np.unique(rings[:, 1], return_inverse=True)
-    keep = np.bincount(piece, weights=meets, minlength=piece.max() + 1)[piece] > 0
-    return LocalMap(local.x, local.y, local.half_size, local.vertices, rings[keep])
+@dataclass(frozen=True)
+class _BevfusionGeometry:
+    """A LocalMap as ``bevfusion`` draws it, built once for every grid of a sample: the polygon
+    pieces as shapely geometry (one MultiPolygon per record piece, map order) with their layer
+    and bounds, and the divider lines as plain segments (``line_points`` (V, 2) global; segment k
+    runs from ``line_points[segment_start[k]]`` to the next point)."""
+
+    polygons: np.ndarray
+    polygon_layers: np.ndarray
+    polygon_bounds: np.ndarray
+    line_points: np.ndarray
+    segment_start: np.ndarray
+
+
+def _bevfusion_geometry(local: LocalMap) -> _BevfusionGeometry:
+    polygons, layers, _ = _pieces(local, polygon=True)
+    lines = local.rings[local.rings[:, 3] == RING_LINE]
+    idx, ring = _ring_vertex_index(lines)
+    return _BevfusionGeometry(polygons, layers, shapely.bounds(polygons).reshape(-1, 4), local.vertices[idx],
+                              np.flatnonzero(ring[:-1] == ring[1:]))
 
 
 def _to_canvas(geoms: np.ndarray, view: MapView, patch: float, canvas: int) -> tuple[np.ndarray, np.ndarray]:
@@ -362,51 +387,109 @@ def _to_canvas(geoms: np.ndarray, view: MapView, patch: float, canvas: int) -> t
     return _affine(shifted, canvas / w, 0.0, 0.0, canvas / h, 0.0, 0.0), kept
 
 
-def rasterise_bevfusion(local: LocalMap, view: MapView, grid: BevGrid) -> np.ndarray:
+# a point this far (metres) inside the patch is inside it for shapely too (its rotation errs by ~1e-13 m)
+_INSIDE_MARGIN = 1e-6
+
+
+def _split_segments(geometry: _BevfusionGeometry, view: MapView, patch: float) -> tuple[np.ndarray, np.ndarray]:
+    """(inside, crossing): the divider segments strictly inside the rotated patch and those that
+    may meet its boundary (indices into segment_start); the rest lie beyond one of its sides."""
+    d = geometry.line_points - np.array([view.x, view.y])
+    c, s = math.cos(view.yaw), math.sin(view.yaw)
+    u, v = d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c  # the patch's own axes
+    half = patch / 2.0
+    inside_point = (np.abs(u) < half - _INSIDE_MARGIN) & (np.abs(v) < half - _INSIDE_MARGIN)
+    a, b = geometry.segment_start, geometry.segment_start + 1
+    inside = inside_point[a] & inside_point[b]
+    beyond = ((np.minimum(u[a], u[b]) > half + _INSIDE_MARGIN) | (np.maximum(u[a], u[b]) < -half - _INSIDE_MARGIN)
+              | (np.minimum(v[a], v[b]) > half + _INSIDE_MARGIN) | (np.maximum(v[a], v[b]) < -half - _INSIDE_MARGIN))
+    return np.flatnonzero(inside), np.flatnonzero(~inside & ~beyond)
+
+
+def _inside_runs(geometry: _BevfusionGeometry, inside: np.ndarray, view: MapView, patch: float, canvas: int) -> list[np.ndarray]:
+    """The runs of consecutive divider segments strictly inside the patch as canvas polylines
+    (int32, truncated as the devkit truncates), through the devkit's arithmetic as plain coordinates."""
+    if not len(inside):
+        return []
+    starts = geometry.segment_start[inside]
+    breaks = np.flatnonzero(np.diff(starts) != 1) + 1  # consecutive segments chain into runs
+    run_first = starts[np.append(0, breaks)]
+    run_points = np.diff(np.append(np.append(0, breaks), len(starts))) + 1
+    idx, _ = vertex_ranges(run_first, run_points)
+    pixels = _canvas_coords(geometry.line_points[idx], view, patch, canvas).astype(np.int32)
+    return np.split(pixels, np.cumsum(run_points)[:-1])
+
+
+def _polygons_meeting(geometry: _BevfusionGeometry, view: MapView, patch: float) -> np.ndarray:
+    """The polygon pieces whose bounds meet those of the rotated patch (the others' intersection is empty)."""
+    lo, hi = geometry.polygon_bounds[:, :2], geometry.polygon_bounds[:, 2:]
+    reach = patch / 2.0 * (abs(math.cos(view.yaw)) + abs(math.sin(view.yaw))) + 1e-6
+    return np.flatnonzero((lo[:, 0] <= view.x + reach) & (hi[:, 0] >= view.x - reach)
+                          & (lo[:, 1] <= view.y + reach) & (hi[:, 1] >= view.y - reach))
+
+
+def rasterise_bevfusion(local: LocalMap, view: MapView, grid: BevGrid,
+                        geometry: _BevfusionGeometry | None = None) -> np.ndarray:
     """(6, n, n) uint8 in MAP_CLASSES order, ``[class, i, j]``: the devkit's get_map_mask at
     ``view`` on ``grid`` (module docstring), transposed to car1's cells, then flipped as the view
-    says. Polygon and line pieces go through shapely together (one call per operation)."""
+    says. ``geometry``: ``local`` as :func:`_bevfusion_geometry` gives it (built once for both
+    grids of a sample).
+
+    The polygon pieces and the divider segments that may meet the patch's boundary go through
+    shapely's clips together (one call per operation; a segment as a 2-point line); the divider
+    segments strictly inside the patch go through the same arithmetic as plain coordinates. That
+    draws the devkit's cells: its clip of a line is segment by segment (the overlay keeps every
+    vertex inside the patch and computes a crossing point from the one segment and patch edge it
+    lies on), and cv2.polylines of a line draws the union of what it draws for its pieces (each
+    segment a 2-pixel band with a round cap at both of its vertices)."""
     _check_grid(grid)
     n = grid.size
+    geometry = _bevfusion_geometry(local) if geometry is None else geometry
+    patch = view.patch_size(grid)
     canvas = np.zeros((len(MAP_CLASSES), n, n), dtype=np.uint8)  # the devkit's [class, row = local y, col = local x]
-    near = _pieces_meeting(local, view, view.patch_size(grid))  # the others' intersection is empty
-    polygon_pieces, polygon_layers, _ = _pieces(near, polygon=True)
-    line_pieces, _, _ = _pieces(near, polygon=False)
-    pieces = np.concatenate([polygon_pieces, line_pieces])
-    if not len(pieces):
-        return canvas
-    pixels, kept = _to_canvas(pieces, view, view.patch_size(grid), n)
-    parts, part_piece = shapely.get_parts(pixels, return_index=True)
-    part_piece = kept[part_piece]
-    line_part = part_piece >= len(polygon_pieces)
-    keep = np.where(line_part, shapely.get_type_id(parts) == _LINESTRING, shapely.get_type_id(parts) == _POLYGON)
-    keep &= ~shapely.is_empty(parts)
-    parts, part_piece, line_part = parts[keep], part_piece[keep], line_part[keep]
-
-    # polygons: per record piece, in map order, its exteriors filled with 1 in one call, then its holes with 0
-    rings, ring_part = shapely.get_rings(parts[~line_part], return_index=True)
-    coords, ring_of_coord = shapely.get_coordinates(rings, return_index=True)
-    points = np.round(coords).astype(np.int32)  # half to even, as the devkit's np.array(coords).round()
-    ring_points = np.split(points, np.cumsum(np.bincount(ring_of_coord, minlength=len(rings)))[:-1])
-    is_exterior = np.append(True, ring_part[1:] != ring_part[:-1])
-    ring_piece = part_piece[~line_part][ring_part]
-    starts = np.flatnonzero(np.append(True, ring_piece[1:] != ring_piece[:-1]))
-    for lo, hi in zip(starts, np.append(starts[1:], len(rings))):
-        mask = canvas[_LAYER_CLASS[polygon_layers[ring_piece[lo]]]]
-        cv2.fillPoly(mask, [ring_points[r] for r in range(lo, hi) if is_exterior[r]], 1)
-        holes = [ring_points[r] for r in range(lo, hi) if not is_exterior[r]]
-        if holes:
-            cv2.fillPoly(mask, holes, 0)
-
-    # lines: every part of every divider, 2 px wide, from truncated coordinates (the union: one call)
-    coords, line_of_coord = shapely.get_coordinates(parts[line_part], return_index=True)
-    lines = np.split(coords.astype(np.int32), np.cumsum(np.bincount(line_of_coord, minlength=int(line_part.sum())))[:-1])
-    if line_part.any():
+    near = _polygons_meeting(geometry, view, patch)
+    inside, crossing = _split_segments(geometry, view, patch)
+    ends = geometry.segment_start[crossing]
+    segments = shapely.linestrings(np.stack([geometry.line_points[ends], geometry.line_points[ends + 1]], axis=1).reshape(-1, 2, 2))
+    pieces = np.concatenate([geometry.polygons[near], segments])
+    lines = _inside_runs(geometry, inside, view, patch, n)
+    if len(pieces):
+        pixels, kept = _to_canvas(pieces, view, patch, n)
+        parts, part_piece = shapely.get_parts(pixels, return_index=True)
+        part_piece = kept[part_piece]
+        line_part = part_piece >= len(near)
+        keep = np.where(line_part, shapely.get_type_id(parts) == _LINESTRING, shapely.get_type_id(parts) == _POLYGON)
+        keep &= ~shapely.is_empty(parts)
+        parts, part_piece, line_part = parts[keep], part_piece[keep], line_part[keep]
+        _fill_polygons(canvas[:MAP_CLASSES.index("divider")], parts[~line_part], part_piece[~line_part],
+                       _LAYER_CLASS[geometry.polygon_layers[near]])
+        coords, line_of_coord = shapely.get_coordinates(parts[line_part], return_index=True)
+        lines += np.split(coords.astype(np.int32), np.cumsum(np.bincount(line_of_coord, minlength=int(line_part.sum())))[:-1])
+    if lines:  # every divider piece 2 px wide, from truncated coordinates (the union: one call)
         cv2.polylines(canvas[MAP_CLASSES.index("divider")], lines, False, 1, 2)
     out = np.empty_like(canvas)
     for c in range(len(MAP_CLASSES)):
         cv2.transpose(canvas[c], dst=out[c])  # [row = local y, col = local x] -> car1's [i = x, j = y]
     return _flipped(out, view)
+
+
+def _fill_polygons(canvas: np.ndarray, parts: np.ndarray, part_piece: np.ndarray, piece_class: np.ndarray) -> None:
+    """Per record piece, in map order, its clipped exteriors (canvas pixels, ``parts``: polygons
+    of the pieces ``part_piece``) filled with 1 in one call, then its holes with 0 (vertices
+    rounded half to even to int32, as the devkit's np.array(coords).round())."""
+    rings, ring_part = shapely.get_rings(parts, return_index=True)
+    coords, ring_of_coord = shapely.get_coordinates(rings, return_index=True)
+    points = np.round(coords).astype(np.int32)
+    ring_points = np.split(points, np.cumsum(np.bincount(ring_of_coord, minlength=len(rings)))[:-1])
+    is_exterior = np.append(True, ring_part[1:] != ring_part[:-1])
+    ring_piece = part_piece[ring_part]
+    starts = np.flatnonzero(np.append(True, ring_piece[1:] != ring_piece[:-1]))
+    for lo, hi in zip(starts, np.append(starts[1:], len(rings))):
+        mask = canvas[piece_class[ring_piece[lo]]]
+        cv2.fillPoly(mask, [ring_points[r] for r in range(lo, hi) if is_exterior[r]], 1)
+        holes = [ring_points[r] for r in range(lo, hi) if not is_exterior[r]]
+        if holes:
+            cv2.fillPoly(mask, holes, 0)
 
 
 # --------------------------------------------------------------------------- exact
@@ -518,11 +601,18 @@ MAP_RASTERISERS = {"bevfusion": rasterise_bevfusion, "exact": rasterise_exact}
 
 def rasterise_map(local: LocalMap, view: MapView, grid: BevGrid, protocol: str) -> np.ndarray:
     """The LocalMap on ``grid`` at ``view`` under ``protocol`` (MAP_PROTOCOLS)."""
-    try:
-        rasterise = MAP_RASTERISERS[protocol]
-    except KeyError:
-        raise Car1InputError(f"map protocol {protocol!r}: known protocols are {', '.join(MAP_RASTERISERS)}") from None
-    return rasterise(local, view, grid)
+    return rasterise_map_grids(local, view, (grid,), protocol)[0]
+
+
+def rasterise_map_grids(local: LocalMap, view: MapView, grids: tuple[BevGrid, ...], protocol: str) -> list[np.ndarray]:
+    """The LocalMap on each of ``grids`` at ``view`` under ``protocol``; ``bevfusion`` builds the
+    sample's shapely geometry once for all of them."""
+    if protocol not in MAP_RASTERISERS:
+        raise Car1InputError(f"map protocol {protocol!r}: known protocols are {', '.join(MAP_RASTERISERS)}")
+    if protocol == "bevfusion":
+        geometry = _bevfusion_geometry(local)
+        return [rasterise_bevfusion(local, view, grid, geometry) for grid in grids]
+    return [MAP_RASTERISERS[protocol](local, view, grid) for grid in grids]
 
 
 def view_cell_centres(view: MapView, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:

@@ -16,7 +16,7 @@ import numpy as np
 
 from car1_data.conventions import GRID_200, GRID_256, MAP_CLASSES, MAP_LAYERS, MAP_PROTOCOLS
 from car1_data.errors import Car1InputError
-from car1_data.map_layers import RING_COLUMNS, local_map, local_map_to_arrays, map_view, rasterise_map, reach_half_size
+from car1_data.map_layers import RING_COLUMNS, local_map, local_map_to_arrays, map_view, rasterise_map_grids, reach_half_size
 from car1_data.nuscenes.map_expansion import MapExpansion, map_expansion_path, read_map_expansion
 from car1_data.store.layout import MapCapacity
 
@@ -94,6 +94,7 @@ def map_rows(token: str, ego_to_global: np.ndarray, expansion: MapExpansion, cap
            "map/vertex_count": np.int32(local.num_vertices), "map/ring_count": np.int32(local.num_rings)}
     view = map_view(ego_to_global)
     for protocol in MAP_PROTOCOLS:
-        for grid in (GRID_200, GRID_256):
-            row[f"map/{protocol}_{grid.name}"] = rasterise_map(local, view, grid, protocol)
+        grids = (GRID_200, GRID_256)
+        for grid, layers in zip(grids, rasterise_map_grids(local, view, grids, protocol)):
+            row[f"map/{protocol}_{grid.name}"] = layers
     return row

@@ -58,7 +58,7 @@ from car1_data.nuscenes.radar_accumulate import encode_radar_features
 from car1_data.nuscenes.radar_pcd import RadarFilter, radar_filter_by_name, radar_keep_mask
 from car1_data.training import radar_history
 from car1_data.store.layout import ProcessReaders, StoreTables, read_car1_attrs
-from car1_data.map_layers import local_map_from_arrays, map_view, rasterise_map, reach_half_size
+from car1_data.map_layers import local_map_from_arrays, map_view, rasterise_map_grids, reach_half_size
 
 LABEL_GRIDS: tuple[BevGrid, ...] = (GRID_200, GRID_256)
 # "float32": ImageNet-normalised RGB, ready for the network; "uint8": RGB 0..255, 4x fewer
@@ -452,7 +452,8 @@ class Car1Dataset(Dataset):
         if reach > square[2]:
             raise Car1InputError(f"{self.store_path}: row {row}: this BEV augmentation reaches {reach:.1f} m from the "
                                  f"ego, the store's map geometry {square[2]:.1f} m; use smaller BEV augmentation ranges")
-        return {f"map_{grid.name}": rasterise_map(local, view, grid, protocol) for grid in (GRID_200, GRID_256)}
+        grids = (GRID_200, GRID_256)
+        return {f"map_{grid.name}": layers for grid, layers in zip(grids, rasterise_map_grids(local, view, grids, protocol))}
 
 
 def check_map_protocol(map_protocol: str | None, store_path: str, bev_aug: BevAugConfig | None) -> str | None:
