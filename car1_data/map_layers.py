@@ -519,7 +519,6 @@ def _polygon_cells(points: np.ndarray, rings: np.ndarray, ring_class: np.ndarray
     (exterior minus its holes). A winding count down each column j: an edge crossing column j
     adds ±1 (its direction times its ring's orientation, negated for a hole) to the cells below
     the crossing (i greater), summed by one cumulative sum along i (contiguous rows: fast)."""
-    out_shape = (classes, n + 1, n)
     if not len(rings):
         return np.zeros((classes, n, n), dtype=bool)
     start, ring = _ring_edges(rings)
@@ -534,10 +533,13 @@ def _polygon_cells(points: np.ndarray, rings: np.ndarray, ring_class: np.ndarray
     col, edge = vertex_ranges(col_lo, cols_per_edge)
     a = a1[edge] + (col - b1[edge]) * (a2[edge] - a1[edge]) / (b2[edge] - b1[edge])
     first_cell = np.clip(np.floor(a) + 1, 0, n).astype(np.int64)  # cells i > a
-    winding = np.zeros(out_shape, dtype=np.int32)
-    np.add.at(winding.reshape(-1), (ring_class[ring[edge]] * (n + 1) + first_cell) * n + col, weight[edge])
-    np.cumsum(winding, axis=1, out=winding)
-    return winding[:, :n] > 0
+    # laid out [i, class, j] so that the sum down i adds whole contiguous rows (numpy's cumsum
+    # along a middle axis is several times slower)
+    winding = np.zeros((n + 1, classes, n), dtype=np.int32)
+    np.add.at(winding.reshape(-1), (first_cell * classes + ring_class[ring[edge]]) * n + col, weight[edge])
+    for i in range(int(first_cell.min(initial=n)) + 1, n):
+        np.add(winding[i], winding[i - 1], out=winding[i])
+    return (winding[:n] > 0).transpose(1, 0, 2)
 
 
 def _near_line_cells(points: np.ndarray, rings: np.ndarray, n: int, radius: float) -> np.ndarray:
