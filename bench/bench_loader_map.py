@@ -9,7 +9,8 @@ expansion of real density written about its ego path (tests/map_crafting.write_c
 blocks of 120 m, 20 m roads, dividers with a node every metre), prepared with ``--map on``.
 Car1Dataset with the training augmentations (every sample re-rasterised at its augmented view
 from the stored geometry, both grids) under map_protocol None, ``bevfusion`` and ``exact``; the
-same samples and draws each time; best of ``--rounds`` passes after a warm-up pass. Writes its
+same samples and draws each time; samples per CPU second of the process (what a loader worker
+spends), best of ``--rounds`` passes taken in turns, after a warm-up pass. Writes its
 section of docs/benchmarks.md with --write.
 """
 from __future__ import annotations
@@ -55,17 +56,21 @@ def build_store(root: Path, samples: int) -> Path:
     return root / "cache" / "all.zarr"
 
 
-def rate(dataset, n: int, rounds: int) -> float:
-    """Samples per second over the first ``n`` samples (epoch 0: the same draws each pass), best of ``rounds``."""
-    for index in range(n):  # warm-up: readers, caches
-        dataset[(0, index)]
-    best = float("inf")
-    for _ in range(rounds):
-        start = time.perf_counter()
+def rates(datasets: dict, n: int, rounds: int) -> dict:
+    """Samples per CPU second of each dataset over its first ``n`` samples (epoch 0: the same
+    draws each pass), best of ``rounds`` passes, the datasets taking turns within each round (so
+    a busy spell of the shared machine falls on all of them)."""
+    for dataset in datasets.values():  # warm-up: readers, caches
         for index in range(n):
             dataset[(0, index)]
-        best = min(best, time.perf_counter() - start)
-    return n / best
+    best = {name: float("inf") for name in datasets}
+    for _ in range(rounds):
+        for name, dataset in datasets.items():
+            start = time.process_time()
+            for index in range(n):
+                dataset[(0, index)]
+            best[name] = min(best[name], time.process_time() - start)
+    return {name: n / seconds for name, seconds in best.items()}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -85,27 +90,26 @@ def main(argv: list[str] | None = None) -> dict:
         store = build_store(Path(tmp), args.samples)
         vertices = read_whole_array(store, "map/vertex_count")
         rings = read_whole_array(store, "map/ring_count")
-        rates = {name: rate(Car1Dataset(store, augment=True, map_protocol=name, image_dtype="uint8", seed=1),
-                            args.samples, args.rounds)
-                 for name in (None, "bevfusion", "exact")}
-    base = rates[None]
+        per_second = rates({name: Car1Dataset(store, augment=True, map_protocol=name, image_dtype="uint8", seed=1)
+                            for name in (None, "bevfusion", "exact")}, args.samples, args.rounds)
+    base = per_second[None]
     lines = [
         "## Loader with map layers (bench/bench_loader_map.py)",
         "",
         f"{machine_line()}; one process, one thread; a synthetic world of {args.samples} samples (7 sweeps, images "
         f"at 0.625) with a map of real density about its path (city blocks; per sample {vertices.mean():.0f} vertices, "
         f"{rings.mean():.0f} rings of geometry within the stored 87.7 m), training augmentations (each sample's map "
-        f"rasterised at its augmented view, both grids); best of {args.rounds} passes.",
+        f"rasterised at its augmented view, both grids); samples per CPU second, best of {args.rounds} passes taken in turns.",
         "",
         "| map layers | samples/s | vs maps off | goal |",
         "| --- | --- | --- | --- |",
         f"| off | {base:.2f} | 1.00x | |",
     ]
     for name in ("bevfusion", "exact"):
-        ratio = rates[name] / base
-        lines.append(f"| `{name}` | {rates[name]:.2f} | {ratio:.2f}x | >= 0.90x: {'met' if ratio >= 0.9 else 'NOT met'} |")
+        ratio = per_second[name] / base
+        lines.append(f"| `{name}` | {per_second[name]:.2f} | {ratio:.2f}x | >= 0.90x: {'met' if ratio >= 0.9 else 'NOT met'} |")
     publish("loader_map", "\n".join(lines), args.write)
-    return {"rates": rates}
+    return {"rates": per_second}
 
 
 if __name__ == "__main__":

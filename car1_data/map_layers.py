@@ -308,9 +308,18 @@ def _canvas_coords(coords: np.ndarray, view: MapView, patch: float, canvas: int)
     (which its clips leave as they are): rotate by −angle about the centre, move to the
     origin, shift by half the patch, scale to the canvas; the same operations as
     :func:`_to_canvas`, so the same doubles."""
+    return _patch_to_canvas(_to_patch_origin(coords, view), patch, canvas)
+
+
+def _to_patch_origin(coords: np.ndarray, view: MapView) -> np.ndarray:
+    """The devkit's rotation by −angle about the view's centre, then its move to the origin."""
     x, y = view.x, view.y
-    local = _affine_coords(_affine_coords(coords, *_rotation_about(-view.angle_degrees, x, y)), 1.0, 0.0, 0.0, 1.0, -x, -y)
-    shifted = _affine_coords(local, 1.0, 0.0, 0.0, 1.0, -0.0 + patch / 2.0, -0.0 + patch / 2.0)
+    return _affine_coords(_affine_coords(coords, *_rotation_about(-view.angle_degrees, x, y)), 1.0, 0.0, 0.0, 1.0, -x, -y)
+
+
+def _patch_to_canvas(coords: np.ndarray, patch: float, canvas: int) -> np.ndarray:
+    """The devkit's shift by half the patch, then its scale to the canvas."""
+    shifted = _affine_coords(coords, 1.0, 0.0, 0.0, 1.0, -0.0 + patch / 2.0, -0.0 + patch / 2.0)
     return _affine_coords(shifted, canvas / patch, 0.0, 0.0, canvas / patch, 0.0, 0.0)
 
 
@@ -377,14 +386,15 @@ def _to_canvas(geoms: np.ndarray, view: MapView, patch: float, canvas: int) -> t
     crossing = ~shapely.contains_properly(rotated_patch, geoms)
     clipped[crossing] = shapely.intersection(geoms[crossing], rotated_patch)
     kept = np.flatnonzero(~shapely.is_empty(clipped))
-    local = _affine(_rotate_about(clipped[kept], -angle, x, y), 1.0, 0.0, 0.0, 1.0, -x, -y)
+    # each shapely.transform call rebuilds every geometry: the devkit's steps applied in turn
+    # within one call give the same doubles
+    local = shapely.transform(clipped[kept], lambda coords: _to_patch_origin(coords, view))
     bounds = shapely.bounds(local)  # likewise for the devkit's second clip, to the axis-aligned patch
     crossing = (bounds[:, 0] < -w / 2.0) | (bounds[:, 1] < -h / 2.0) | (bounds[:, 2] > w / 2.0) | (bounds[:, 3] > h / 2.0)
     local[crossing] = shapely.intersection(local[crossing], shapely.box(-w / 2.0, -h / 2.0, w / 2.0, h / 2.0))
     again = ~shapely.is_empty(local)
     local, kept = local[again], kept[again]
-    shifted = _affine(local, 1.0, 0.0, 0.0, 1.0, -0.0 + w / 2.0, -0.0 + h / 2.0)
-    return _affine(shifted, canvas / w, 0.0, 0.0, canvas / h, 0.0, 0.0), kept
+    return shapely.transform(local, lambda coords: _patch_to_canvas(coords, patch, canvas)), kept
 
 
 # a point this far (metres) inside the patch is inside it for shapely too (its rotation errs by ~1e-13 m)
