@@ -6,10 +6,12 @@ docs/conventions.md ("Map protocols"), for the sample as stored or augmented (:c
   ``NuScenesMapExplorer.get_map_mask`` (map_api.py) as BEVFusion's ``LoadBEVSegmentation`` and
   the CaR1 authors' copy of it call it: patch centre (x, y), patch angle = the view's yaw in
   degrees, patch = the grid's extent (divided by the view's scale), canvas = the grid's cells;
-  transposed to car1's ``[i, j]``; divider = road_divider ∪ lane_divider. The same shapely
-  operations in the same order on the same geometry (clipped to a square first, which changes
-  no cell): clip to the rotated patch, rotate by −angle about the centre, move to the origin,
-  clip to the axis-aligned patch, shift by half the patch, scale to the canvas; polygons:
+  transposed to car1's ``[i, j]``; divider = road_divider ∪ lane_divider. The devkit's
+  chain on the same geometry (clipped to a square first, which changes no cell): clip to the
+  rotated patch, rotate by −angle about the centre, move to the origin, clip to the
+  axis-aligned patch, shift by half the patch, scale to the canvas; done faster where that
+  draws the same cells (a divider segment by segment, a polygon that crosses the patch
+  boundary cut in the patch's frame: rasterise_bevfusion, _polygon_pixels); polygons:
   vertices rounded half to even to int32, per record piece one ``cv2.fillPoly(1)`` with all its
   exteriors then one ``cv2.fillPoly(0)`` with its holes, in map order; lines: coordinates
   truncated to int32, ``cv2.polylines(closed=False, color=1, thickness=2)``, every piece of a
@@ -376,10 +378,8 @@ def _bevfusion_geometry(local: LocalMap) -> _BevfusionGeometry:
 def _to_canvas(geoms: np.ndarray, view: MapView, patch: float, canvas: int) -> tuple[np.ndarray, np.ndarray]:
     """The devkit's chain from global geometry to canvas pixels; returns (geometries, which of
     the inputs they are), the empty ones dropped where the devkit drops them."""
-    x, y, angle = view.x, view.y, view.angle_degrees
     h = w = patch
-    rotated_patch = _rotate_about(np.array([shapely.box(x - w / 2.0, y - h / 2.0, x + w / 2.0, y + h / 2.0)]), angle, x, y)[0]
-    shapely.prepare(rotated_patch)
+    rotated_patch = _rotated_patch(view, patch)
     # a piece in the patch's interior is its own intersection with it (no edge crosses, so the
     # overlay gives its very vertices back): the overlay, the slow step, only where an edge crosses
     clipped = geoms.copy()
@@ -445,36 +445,36 @@ def rasterise_bevfusion(local: LocalMap, view: MapView, grid: BevGrid,
     says. ``geometry``: ``local`` as :func:`_bevfusion_geometry` gives it (built once for both
     grids of a sample).
 
-    The polygon pieces and the divider segments that may meet the patch's boundary go through
-    shapely's clips together (one call per operation; a segment as a 2-point line); the divider
-    segments strictly inside the patch go through the same arithmetic as plain coordinates. That
-    draws the devkit's cells: its clip of a line is segment by segment (the overlay keeps every
-    vertex inside the patch and computes a crossing point from the one segment and patch edge it
-    lies on), and cv2.polylines of a line draws the union of what it draws for its pieces (each
-    segment a 2-pixel band with a round cap at both of its vertices)."""
+    Dividers: the segments that may meet the patch's boundary go through the devkit's clips (one
+    shapely call per operation; a segment as a 2-point line), the segments strictly inside it
+    through the same arithmetic as plain coordinates. That draws the devkit's cells: its clip of
+    a line is segment by segment (the overlay keeps every vertex inside the patch and computes a
+    crossing point from the one segment and patch edge it lies on), and cv2.polylines of a line
+    draws the union of what it draws for its pieces (each segment a 2-pixel band with a round cap
+    at both of its vertices). Polygons: see :func:`_polygon_pixels`."""
     _check_grid(grid)
     n = grid.size
     geometry = _bevfusion_geometry(local) if geometry is None else geometry
     patch = view.patch_size(grid)
     canvas = np.zeros((len(MAP_CLASSES), n, n), dtype=np.uint8)  # the devkit's [class, row = local y, col = local x]
-    near = _polygons_meeting(geometry, view, patch)
+    fills = _polygon_pixels(geometry, view, patch, n)
+    for piece in sorted(fills):  # per record piece, in map order: its exteriors filled with 1 in one call, then its holes with 0
+        mask = canvas[_LAYER_CLASS[geometry.polygon_layers[piece]]]
+        exteriors, holes = fills[piece]
+        if exteriors:
+            cv2.fillPoly(mask, exteriors, 1)
+        if holes:
+            cv2.fillPoly(mask, holes, 0)
     inside, crossing = _split_segments(geometry, view, patch)
     ends = geometry.segment_start[crossing]
-    segments = shapely.linestrings(np.stack([geometry.line_points[ends], geometry.line_points[ends + 1]], axis=1).reshape(-1, 2, 2))
-    pieces = np.concatenate([geometry.polygons[near], segments])
     lines = _inside_runs(geometry, inside, view, patch, n)
-    if len(pieces):
-        pixels, kept = _to_canvas(pieces, view, patch, n)
-        parts, part_piece = shapely.get_parts(pixels, return_index=True)
-        part_piece = kept[part_piece]
-        line_part = part_piece >= len(near)
-        keep = np.where(line_part, shapely.get_type_id(parts) == _LINESTRING, shapely.get_type_id(parts) == _POLYGON)
-        keep &= ~shapely.is_empty(parts)
-        parts, part_piece, line_part = parts[keep], part_piece[keep], line_part[keep]
-        _fill_polygons(canvas[:MAP_CLASSES.index("divider")], parts[~line_part], part_piece[~line_part],
-                       _LAYER_CLASS[geometry.polygon_layers[near]])
-        coords, line_of_coord = shapely.get_coordinates(parts[line_part], return_index=True)
-        lines += np.split(coords.astype(np.int32), np.cumsum(np.bincount(line_of_coord, minlength=int(line_part.sum())))[:-1])
+    if len(ends):
+        segments = shapely.linestrings(np.stack([geometry.line_points[ends], geometry.line_points[ends + 1]], axis=1))
+        pixels, _ = _to_canvas(segments, view, patch, n)
+        parts = shapely.get_parts(pixels)
+        parts = parts[(shapely.get_type_id(parts) == _LINESTRING) & ~shapely.is_empty(parts)]
+        coords, line_of_coord = shapely.get_coordinates(parts, return_index=True)
+        lines += np.split(coords.astype(np.int32), np.cumsum(np.bincount(line_of_coord, minlength=len(parts)))[:-1])
     if lines:  # every divider piece 2 px wide, from truncated coordinates (the union: one call)
         cv2.polylines(canvas[MAP_CLASSES.index("divider")], lines, False, 1, 2)
     out = np.empty_like(canvas)
@@ -483,23 +483,67 @@ def rasterise_bevfusion(local: LocalMap, view: MapView, grid: BevGrid,
     return _flipped(out, view)
 
 
-def _fill_polygons(canvas: np.ndarray, parts: np.ndarray, part_piece: np.ndarray, piece_class: np.ndarray) -> None:
-    """Per record piece, in map order, its clipped exteriors (canvas pixels, ``parts``: polygons
-    of the pieces ``part_piece``) filled with 1 in one call, then its holes with 0 (vertices
-    rounded half to even to int32, as the devkit's np.array(coords).round())."""
+def _polygon_pixels(geometry: _BevfusionGeometry, view: MapView, patch: float, canvas: int) -> dict[int, tuple[list, list]]:
+    """piece -> (exterior rings, hole rings) in canvas pixels (int32, rounded half to even as the
+    devkit's np.array(coords).round()) of the polygon pieces the patch meets.
+
+    Pieces inside the patch and invalid ones (drivable_area's, which the devkit draws) take the
+    devkit's chain as it is (:func:`_to_canvas`). A valid piece that crosses the patch's boundary
+    is moved into the patch's frame first and cut there by shapely.clip_by_rect (GEOS's
+    rectangle clipper, ~20x faster than its overlay, which costs ~1 µs a vertex): P ∩ C is the
+    same region; its vertices inside the patch are the same doubles (the same rotation applied
+    to them); the crossing points lie on the same patch sides, computed in the rotated frame
+    rather than before the rotation (they differ in the last bits: a cell changes only where one
+    lies within ~1e-12 px of a rounding boundary, x.5); corners round to the canvas corners
+    either way; and the fill does not see the rest: cv2.fillPoly's cells are a function of the
+    edges one call receives (each drawn as a line normalised left to right, the fill even-odd
+    between the edges met on a row), not of how they chain into rings, their direction or first
+    vertex, and both clippers keep as holes exactly P's holes inside the patch untouched. The
+    devkit's second clip, to the axis-aligned patch after the rotation, then has nothing to cut."""
+    near = _polygons_meeting(geometry, view, patch)
+    if not len(near):
+        return {}
+    pieces = geometry.polygons[near]
+    crossing = ~shapely.contains_properly(_rotated_patch(view, patch), pieces)
+    drivable = crossing & (geometry.polygon_layers[near] == MAP_LAYERS.index("drivable_area"))
+    if drivable.any():
+        crossing[drivable] = shapely.is_valid(pieces[drivable])
+    fills: dict[int, tuple[list, list]] = {}
+    if (~crossing).any():
+        pixels, kept = _to_canvas(pieces[~crossing], view, patch, canvas)
+        fills.update(_rings_in_pixels(pixels, near[~crossing][kept]))
+    if crossing.any():
+        local = shapely.transform(pieces[crossing], lambda coords: _to_patch_origin(coords, view))
+        clipped = shapely.clip_by_rect(local, -patch / 2.0, -patch / 2.0, patch / 2.0, patch / 2.0)
+        kept = np.flatnonzero(~shapely.is_empty(clipped))
+        pixels = shapely.transform(clipped[kept], lambda coords: _patch_to_canvas(coords, patch, canvas))
+        fills.update(_rings_in_pixels(pixels, near[crossing][kept]))
+    return fills
+
+
+def _rotated_patch(view: MapView, patch: float):
+    """The devkit's patch: the square of side ``patch`` about the view's centre, rotated by its angle (prepared)."""
+    x, y, w = view.x, view.y, patch
+    rotated = _rotate_about(np.array([shapely.box(x - w / 2.0, y - w / 2.0, x + w / 2.0, y + w / 2.0)]), view.angle_degrees, x, y)[0]
+    shapely.prepare(rotated)
+    return rotated
+
+
+def _rings_in_pixels(pixels: np.ndarray, piece_of: np.ndarray) -> dict[int, tuple[list, list]]:
+    """piece -> (exterior rings, hole rings) of canvas-pixel geometries (``pixels``, of the
+    pieces ``piece_of``), their polygon parts' vertices rounded half to even to int32."""
+    parts, part_of = shapely.get_parts(pixels, return_index=True)
+    keep = (shapely.get_type_id(parts) == _POLYGON) & ~shapely.is_empty(parts)
+    parts, part_piece = parts[keep], piece_of[part_of[keep]]
     rings, ring_part = shapely.get_rings(parts, return_index=True)
     coords, ring_of_coord = shapely.get_coordinates(rings, return_index=True)
     points = np.round(coords).astype(np.int32)
     ring_points = np.split(points, np.cumsum(np.bincount(ring_of_coord, minlength=len(rings)))[:-1])
     is_exterior = np.append(True, ring_part[1:] != ring_part[:-1])
-    ring_piece = part_piece[ring_part]
-    starts = np.flatnonzero(np.append(True, ring_piece[1:] != ring_piece[:-1]))
-    for lo, hi in zip(starts, np.append(starts[1:], len(rings))):
-        mask = canvas[piece_class[ring_piece[lo]]]
-        cv2.fillPoly(mask, [ring_points[r] for r in range(lo, hi) if is_exterior[r]], 1)
-        holes = [ring_points[r] for r in range(lo, hi) if not is_exterior[r]]
-        if holes:
-            cv2.fillPoly(mask, holes, 0)
+    fills: dict[int, tuple[list, list]] = {}
+    for r, piece in enumerate(part_piece[ring_part].tolist()):
+        fills.setdefault(piece, ([], []))[0 if is_exterior[r] else 1].append(ring_points[r])
+    return fills
 
 
 # --------------------------------------------------------------------------- exact

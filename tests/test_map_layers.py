@@ -23,13 +23,14 @@ from car1_data.map_layers import (
     rasterise_bevfusion,
     rasterise_exact,
     rasterise_map,
+    rasterise_map_grids,
     reach_half_size,
     view_cell_centres,
 )
 from car1_data.nuscenes.map_expansion import read_map_expansion
 from car1_data.training.augment import BevAugParams, bev_transform
 from tests.conftest import HAS_DEVKIT, NO_DEVKIT, requires_devkit
-from tests.map_crafting import random_map
+from tests.map_crafting import random_map, write_city_map
 
 CENTRE = np.array([600.0, 1700.0])
 GRIDS = [GRID_200, GRID_256]
@@ -58,7 +59,12 @@ def random_views(seed: int, count: int, scaled: bool = False, flipped: bool = Fa
 
 @pytest.fixture
 def devkit_map(synthetic_map, monkeypatch):
-    """The devkit's NuScenesMap over the synthetic map, with ONE patch: nuscenes-devkit 1.2.0's
+    """The devkit's NuScenesMap over the synthetic map (see ``patched_devkit_map``)."""
+    return patched_devkit_map(synthetic_map[0], monkeypatch)
+
+
+def patched_devkit_map(root, monkeypatch):
+    """The devkit's NuScenesMap over the map under ``root``, with ONE patch: nuscenes-devkit 1.2.0's
     ``NuScenesMapExplorer.mask_for_lines`` iterates a MultiLineString directly (``for line in
     lines``), which Shapely 2 refuses (TypeError: 'MultiLineString' object is not iterable) for
     every divider the patch cuts into pieces; the patched version iterates ``lines.geoms`` and
@@ -76,7 +82,6 @@ def devkit_map(synthetic_map, monkeypatch):
         return mask
 
     monkeypatch.setattr(NuScenesMapExplorer, "mask_for_lines", staticmethod(mask_for_lines))
-    root, _, _ = synthetic_map
     return NuScenesMap(dataroot=str(root), map_name="boston-seaport")
 
 
@@ -106,6 +111,33 @@ def test_bevfusion_equals_devkit_get_map_mask(synthetic_map, devkit_map, grid):
             assert np.array_equal(ours[c], theirs[c]), (name, view, int((ours[c] != theirs[c]).sum()))
         drawn += theirs.sum(axis=(1, 2)).astype(np.int64)
     assert (drawn > 0).all(), drawn  # every class was on some patch
+
+
+@requires_devkit
+def test_bevfusion_equals_devkit_on_a_map_of_real_density(tmp_path, monkeypatch):
+    """City blocks (tests/map_crafting.write_city_map: road and walkway rings with their holes,
+    a node every 1-2 m, dividers with a node every metre), so that every view cuts long rings
+    with holes across the patch boundary (clipped in the patch's frame, see
+    map_layers._polygon_pixels) and dividers at many points: equal to the devkit cell for cell
+    on both grids, at rotated, scaled and flipped views."""
+    write_city_map(tmp_path / "maps" / "expansion" / "boston-seaport.json", (3, 3), origin=(300.0, 300.0))
+    expansion = read_map_expansion(tmp_path, "boston-seaport")
+    nusc_map = patched_devkit_map(tmp_path, monkeypatch)
+    rng = np.random.default_rng(3)
+    drawn = np.zeros(len(MAP_CLASSES), dtype=np.int64)
+    for _ in range(5):
+        x, y = rng.uniform(300.0, 580.0, 2)
+        view = MapView(float(x), float(y), float(rng.uniform(-math.pi, math.pi)), float(rng.uniform(0.9, 1.1)),
+                       bool(rng.uniform() < 0.5), bool(rng.uniform() < 0.5))
+        local = local_map(expansion, view.x, view.y, REACH)
+        for grid, ours in zip(GRIDS, rasterise_map_grids(local, view, tuple(GRIDS), "bevfusion")):
+            theirs = devkit_classes(nusc_map, view.x, view.y, view.patch_size(grid), view.angle_degrees, grid.size)
+            theirs = theirs[:, ::-1] if view.flip_x else theirs
+            theirs = theirs[:, :, ::-1] if view.flip_y else theirs
+            for c, name in enumerate(MAP_CLASSES):
+                assert np.array_equal(ours[c], theirs[c]), (name, grid.name, view, int((ours[c] != theirs[c]).sum()))
+            drawn += theirs.sum(axis=(1, 2)).astype(np.int64)
+    assert (drawn > 0).all(), drawn  # every class was on some view
 
 
 @requires_devkit
