@@ -269,7 +269,8 @@ def test_a_broken_record_with_several_workers_is_named(synth_world, tmp_path):
     root = tmp_path / "world"
     root.mkdir()
     for entry in synth_world.dataroot.iterdir():
-        (root / entry.name).symlink_to(entry)
+        if entry.name != "maps":  # a linked maps/ would receive the broken map: the session's world, every later test's
+            (root / entry.name).symlink_to(entry)
     positions = ego_positions(synth_world.dataroot, synth_world.version)
     builder = random_map(np.random.default_rng(100), centre=np.mean([xy.mean(axis=0) for xy in positions.values()], axis=0),
                          radius=120.0)
