@@ -363,6 +363,7 @@ class _BevfusionGeometry:
     polygons: np.ndarray
     polygon_layers: np.ndarray
     polygon_bounds: np.ndarray
+    polygon_valid: np.ndarray  # shapely's is_valid (drivable_area's; the other layers' invalid polygons are not stored)
     line_points: np.ndarray
     segment_start: np.ndarray
 
@@ -371,7 +372,11 @@ def _bevfusion_geometry(local: LocalMap) -> _BevfusionGeometry:
     polygons, layers, _ = _pieces(local, polygon=True)
     lines = local.rings[local.rings[:, 3] == RING_LINE]
     idx, ring = _ring_vertex_index(lines)
-    return _BevfusionGeometry(polygons, layers, shapely.bounds(polygons).reshape(-1, 4), local.vertices[idx],
+    valid = np.ones(len(polygons), dtype=bool)
+    drivable = layers == MAP_LAYERS.index("drivable_area")
+    if drivable.any():
+        valid[drivable] = shapely.is_valid(polygons[drivable])
+    return _BevfusionGeometry(polygons, layers, shapely.bounds(polygons).reshape(-1, 4), valid, local.vertices[idx],
                               np.flatnonzero(ring[:-1] == ring[1:]))
 
 
@@ -504,21 +509,19 @@ def _polygon_pixels(geometry: _BevfusionGeometry, view: MapView, patch: float, c
     if not len(near):
         return {}
     pieces = geometry.polygons[near]
-    crossing = ~shapely.contains_properly(_rotated_patch(view, patch), pieces)
-    drivable = crossing & (geometry.polygon_layers[near] == MAP_LAYERS.index("drivable_area"))
-    if drivable.any():
-        crossing[drivable] = shapely.is_valid(pieces[drivable])
-    fills: dict[int, tuple[list, list]] = {}
+    crossing = ~shapely.contains_properly(_rotated_patch(view, patch), pieces) & geometry.polygon_valid[near]
+    pixels, piece_of = [], []
     if (~crossing).any():
-        pixels, kept = _to_canvas(pieces[~crossing], view, patch, canvas)
-        fills.update(_rings_in_pixels(pixels, near[~crossing][kept]))
+        drawn, kept = _to_canvas(pieces[~crossing], view, patch, canvas)
+        pixels.append(drawn)
+        piece_of.append(near[~crossing][kept])
     if crossing.any():
         local = shapely.transform(pieces[crossing], lambda coords: _to_patch_origin(coords, view))
         clipped = shapely.clip_by_rect(local, -patch / 2.0, -patch / 2.0, patch / 2.0, patch / 2.0)
         kept = np.flatnonzero(~shapely.is_empty(clipped))
-        pixels = shapely.transform(clipped[kept], lambda coords: _patch_to_canvas(coords, patch, canvas))
-        fills.update(_rings_in_pixels(pixels, near[crossing][kept]))
-    return fills
+        pixels.append(shapely.transform(clipped[kept], lambda coords: _patch_to_canvas(coords, patch, canvas)))
+        piece_of.append(near[crossing][kept])
+    return _rings_in_pixels(np.concatenate(pixels), np.concatenate(piece_of))
 
 
 def _rotated_patch(view: MapView, patch: float):
