@@ -71,6 +71,9 @@ def main(argv: list[str] | None = None) -> dict:
         "",
         f"Slope with maps / without: **{on[0] / off[0]:.2f}x** ({(on[0] - off[0]) * 1e3:+.1f} ms per sample).",
     ]
+    if min(off[1], on[1]) < 0:
+        lines += ["", "A negative intercept: the shared machine was busier during one size's runs than the other's, so "
+                  "the slopes are not to be trusted; run it again."]
     publish("prepare_map", "\n".join(lines), args.write)
     return {"runs": runs, "slope_ratio": on[0] / off[0]}
 
