@@ -90,7 +90,8 @@ def test_bev_flip_and_radar_time_base_reach_their_configs(monkeypatch, tmp_path)
     from cli.main import app
 
     seen = []
-    monkeypatch.setattr(train_module, "train", lambda cfg: seen.append(cfg) or {"step": 0, "best_iou": 0.0, "out": cfg.out})
+    monkeypatch.setattr(train_module, "train", lambda cfg: seen.append(cfg) or {"step": 0, "best_iou": 0.0, "best_by": "vehicle",
+                                                                          "out": cfg.out})
     monkeypatch.setattr(prepare_module, "prepare", lambda options: seen.append(options) or [])
     base = ["train", "--cache", str(tmp_path), "--out", str(tmp_path / "run")]
     for extra in (["--bev-flip"], ["--no-bev-flip"], []):

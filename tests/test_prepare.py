@@ -94,7 +94,9 @@ def test_numeric_arrays_read_by_tensorstore(stores):
     omc, _ = stores
     root = Path(omc.store.root)
     names = [name for name, member in omc.members(max_depth=None) if isinstance(member, zarr.Array)]
-    assert len(names) == 27
+    # 27 arrays, and the 9 map arrays where the dataroot has its map expansion (the synthetic world)
+    assert len(names) == (36 if omc.attrs["car1"]["map"] else 27)
+    assert any(name.startswith("map/") for name in names) == (omc.attrs["car1"]["map"] is not None)
     for name in names:
         spec = {"driver": "zarr3", "kvstore": {"driver": "file", "path": str(root / name)}}
         theirs = ts.open(spec, read=True).result().read().result()

@@ -300,7 +300,8 @@ def test_shard_files_are_the_bytes_zarr_python_writes(synth_world, tmp_path):
 
     shutil.copytree(ours, theirs, ignore=lambda folder, names: [n for n in names if n == "c"])  # metadata only
     mine = files(ours)
-    assert not files(theirs) and len(mine) == 3 * 27  # 3 files of each of the 27 arrays
+    arrays = 36 if zarr.open_group(str(ours), mode="r").attrs["car1"]["map"] else 27  # the 9 map arrays: a world with its map
+    assert not files(theirs) and len(mine) == 3 * arrays  # 3 files of each array
     a = zarr.open_group(str(ours), mode="r")
     names = sorted(n for n, m in a.members(max_depth=None) if isinstance(m, zarr.Array))
     with zarr.config.set({"array.write_empty_chunks": True}):

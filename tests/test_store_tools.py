@@ -69,7 +69,8 @@ def test_reader_equals_zarr_python_on_every_array(small_store):
 
     group = zarr.open_group(str(small_store), mode="r")
     names = array_names(small_store)
-    assert len(names) == 27
+    assert len(names) == (36 if group.attrs["car1"]["map"] else 27)  # with the 9 map arrays of a world with its map
+    assert any(name.startswith("map/") for name in names) == (group.attrs["car1"]["map"] is not None)
     for name in names:
         with warnings.catch_warnings():
             warnings.simplefilter("error")  # prepare's layout: read directly, no fallback warning
