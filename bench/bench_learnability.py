@@ -100,6 +100,43 @@ def geometry_probe(cache: Path, input_scale: float, steps: int = 300) -> dict[st
     return out
 
 
+def synth_and_prepare(work: Path, args, car1: list[str], env: dict, prepare_options: tuple[str, ...] = ()) -> Path:
+    """The learnability world (``car1 synth``, kept when already there) and its train and val
+    stores (images at 0.3): the cache folder."""
+    world = work / "world"
+    if not (world / "car1_synth_complete.json").exists():
+        subprocess.run([*car1, "synth", "--out", str(world), "--scenes", str(args.scenes), "--samples", str(args.samples),
+                        "--val-scenes", str(args.val_scenes), "--overwrite"], check=True, env=env)
+    cache = work / "cache"
+    subprocess.run([*car1, "prepare", "--dataroot", str(world), "--version", "v1.0-trainval", "--split", "train,val",
+                    "--out", str(cache), "--image-scale", "0.3", *prepare_options], check=True, env=env)
+    return cache
+
+
+def train_modes(work: Path, cache: Path, modes: list[str], args, car1: list[str], env: dict,
+                train_options: tuple[str, ...] = ()) -> None:
+    """``car1 train`` of the tiny preset in each mode (run-<mode> under ``work``, logs beside),
+    ``args.parallel`` at a time, the learnability settings plus ``train_options``."""
+    pending, running = list(modes), []
+    while pending or running:
+        while pending and len(running) < args.parallel:
+            mode = pending.pop(0)
+            run = work / f"run-{mode}"
+            subprocess.run(["rm", "-rf", str(run)], check=True)
+            command = [*car1, "train", "--cache", str(cache), "--out", str(run), "--preset", "tiny", "--mode", mode,
+                       "--epochs", str(args.epochs), "--batch-size", "2", "--effective-batch", str(args.effective_batch),
+                       "--lr", str(args.lr), "--workers", "1", "--input-scale", str(args.input_scale),
+                       "--labels", "exact", *train_options]
+            log = open(work / f"train-{mode}.log", "w")
+            running.append((mode, subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)))
+        time.sleep(2)
+        for mode, process in list(running):
+            if process.poll() is not None:
+                running.remove((mode, process))
+                if process.returncode != 0:
+                    raise SystemExit(f"training {mode} failed: see {work / f'train-{mode}.log'}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--work", default="/tmp/car1-learnability")
@@ -118,34 +155,12 @@ def main() -> None:
     car1 = [sys.executable, "-m", "cli"]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     started = time.perf_counter()
-    world = work / "world"
-    if not (world / "car1_synth_complete.json").exists():
-        subprocess.run([*car1, "synth", "--out", str(world), "--scenes", str(args.scenes), "--samples", str(args.samples),
-                        "--val-scenes", str(args.val_scenes), "--overwrite"], check=True, env=env)
-    cache = work / "cache"
-    subprocess.run([*car1, "prepare", "--dataroot", str(world), "--version", "v1.0-trainval", "--split", "train,val",
-                    "--out", str(cache), "--image-scale", "0.3"], check=True, env=env)
+    cache = synth_and_prepare(work, args, car1, env)
     t_data = time.perf_counter() - started
 
     modes = [m for m in args.modes.split(",") if m]
-    pending, running = ([] if args.skip_train else list(modes)), []
-    while pending or running:
-        while pending and len(running) < args.parallel:
-            mode = pending.pop(0)
-            run = work / f"run-{mode}"
-            subprocess.run(["rm", "-rf", str(run)], check=True)
-            command = [*car1, "train", "--cache", str(cache), "--out", str(run), "--preset", "tiny", "--mode", mode,
-                       "--epochs", str(args.epochs), "--batch-size", "2", "--effective-batch", str(args.effective_batch),
-                       "--lr", str(args.lr), "--workers", "1", "--input-scale", str(args.input_scale),
-                       "--labels", "exact"]  # the trivial baselines are on the stored (exact) maps
-            log = open(work / f"train-{mode}.log", "w")
-            running.append((mode, subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)))
-        time.sleep(2)
-        for mode, process in list(running):
-            if process.poll() is not None:
-                running.remove((mode, process))
-                if process.returncode != 0:
-                    raise SystemExit(f"training {mode} failed: see {work / f'train-{mode}.log'}")
+    if not args.skip_train:  # the trivial baselines are on the stored (exact) maps: --labels exact
+        train_modes(work, cache, modes, args, car1, env)
     timing = work / "train-minutes.json"  # kept for --skip-train reports
     if not args.skip_train:
         timing.write_text(json.dumps({"minutes": (time.perf_counter() - started - t_data) / 60, "parallel": args.parallel}))

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.bench_learnability import synth_and_prepare, train_modes
 from bench.report import machine_line, publish
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -71,34 +72,11 @@ def main(argv: list[str] | None = None) -> dict:
     car1 = [sys.executable, "-m", "cli"]
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
     started = time.perf_counter()
-    world = work / "world"
-    if not (world / "car1_synth_complete.json").exists():
-        subprocess.run([*car1, "synth", "--out", str(world), "--scenes", str(args.scenes), "--samples", str(args.samples),
-                        "--val-scenes", str(args.val_scenes), "--overwrite"], check=True, env=env)
-    cache = work / "cache"
-    subprocess.run([*car1, "prepare", "--dataroot", str(world), "--version", "v1.0-trainval", "--split", "train,val",
-                    "--out", str(cache), "--image-scale", "0.3", "--map", "on"], check=True, env=env)
+    cache = synth_and_prepare(work, args, car1, env, ("--map", "on"))
     t_data = time.perf_counter() - started
-
     modes = [m for m in args.modes.split(",") if m]
-    pending, running = ([] if args.skip_train else list(modes)), []
-    while pending or running:
-        while pending and len(running) < args.parallel:
-            mode = pending.pop(0)
-            run = work / f"run-{mode}"
-            subprocess.run(["rm", "-rf", str(run)], check=True)
-            command = [*car1, "train", "--cache", str(cache), "--out", str(run), "--preset", "tiny", "--mode", mode,
-                       "--task", "multitask", "--epochs", str(args.epochs), "--batch-size", "2", "--effective-batch",
-                       str(args.effective_batch), "--lr", str(args.lr), "--workers", "1", "--input-scale",
-                       str(args.input_scale), "--labels", "exact"]
-            log = open(work / f"train-{mode}.log", "w")
-            running.append((mode, subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT)))
-        time.sleep(2)
-        for mode, process in list(running):
-            if process.poll() is not None:
-                running.remove((mode, process))
-                if process.returncode != 0:
-                    raise SystemExit(f"training {mode} failed: see {work / f'train-{mode}.log'}")
+    if not args.skip_train:
+        train_modes(work, cache, modes, args, car1, env, ("--task", "multitask"))
     t_train = time.perf_counter() - started - t_data
     results: dict[str, dict] = {}
     for mode in modes:

@@ -91,6 +91,16 @@ def reach_half_size(extent: float, min_scale: float = 1.0, max_shift: float = 0.
     return (extent / 2.0 * math.sqrt(2.0) + max_shift) / min_scale + MAP_DIVIDER_HALF_WIDTH + 0.5
 
 
+TRANSLATION_REACH_SIGMAS = 8  # a Gaussian translation past 8 standard deviations: probability below 1e-15
+
+
+def bev_augmentation_reach(extent: float, min_scale: float, translation_std_xy: tuple[float, float]) -> float:
+    """:func:`reach_half_size` of a BEV augmentation of any rotation, scale down to ``min_scale``
+    and a Gaussian translation of these standard deviations (x, y, metres), taken as reaching
+    TRANSLATION_REACH_SIGMAS of them: what prepare stores and what the loader checks against it."""
+    return reach_half_size(extent, min_scale, TRANSLATION_REACH_SIGMAS * math.hypot(*translation_std_xy))
+
+
 def local_map(expansion: MapExpansion, x: float, y: float, half_size: float | None) -> LocalMap:
     """The records whose geometry meets the axis-aligned square of half-size ``half_size``
     metres about global (x, y), clipped to it (shapely ``intersection``, as the devkit clips);

@@ -809,8 +809,10 @@ class StoreTables:
     category: np.ndarray  # (boxes,) int16 index into category_names
     lidar_radar_points: np.ndarray  # (boxes,) int32 num_lidar_pts + num_radar_pts (the label protocols select on it)
     category_names: tuple[str, ...] = ()  # attrs car1.categories
+    ego_to_global: np.ndarray | None = None  # (rows, 4, 4) float64 ego pose at t_ref
     map_vertex_count: np.ndarray | None = None  # (rows,) int32, a store with map layers only
     map_ring_count: np.ndarray | None = None  # (rows,) int32
+    map_square: np.ndarray | None = None  # (rows, 3) float64 x, y, half-size of the stored geometry's square
 
     @classmethod
     def read(cls, store_path: str | Path) -> "StoreTables":
@@ -835,6 +837,7 @@ class StoreTables:
                 counts = whole(name)
                 _first_outside(store_path, name, layouts, counts, 0, layouts[capacity_of].shape[1], "its capacity")
                 map_counts[name.replace("/", "_")] = counts.astype(np.int32)
+            map_counts["map_square"] = whole("map/square").astype(np.float64)
         vehicle_index = np.array([c in set(vehicle_categories) for c in categories] + [False], dtype=bool)
         box_count = box_count.astype(np.int64)
         footprints = whole("boxes/footprint")
@@ -857,6 +860,7 @@ class StoreTables:
             lidar_radar_points=(whole("boxes/num_lidar_pts").astype(np.int32)
                                 + whole("boxes/num_radar_pts").astype(np.int32))[keep],
             category_names=tuple(categories),
+            ego_to_global=whole("sample/ego_to_global").astype(np.float64),
             **map_counts,
         )
 

@@ -16,24 +16,23 @@ import numpy as np
 
 from car1_data.conventions import GRID_200, GRID_256, MAP_CLASSES, MAP_LAYERS, MAP_PROTOCOLS
 from car1_data.errors import Car1InputError
-from car1_data.map_layers import RING_COLUMNS, local_map, local_map_to_arrays, map_view, rasterise_map_grids, reach_half_size
+from car1_data.map_layers import RING_COLUMNS, local_map, local_map_to_arrays, map_view, rasterise_map_grids, TRANSLATION_REACH_SIGMAS, bev_augmentation_reach
 from car1_data.nuscenes.map_expansion import MapExpansion, map_expansion_path, read_map_expansion
 from car1_data.store.layout import MapCapacity
 
 MAP_MODES = ("auto", "on", "off")
 # The BEV augmentation the stored geometry must serve (car1_data.training.augment.BevAugConfig's
-# defaults, the CaR1 authors' GlobalRotScaleTrans): any rotation, scale down to 0.9, and a
-# translation of up to 8 standard deviations of 0.5 m on each axis (a draw past that has a
-# probability below 1e-15). The loader refuses a BEV augmentation that could reach further.
+# defaults, the CaR1 authors' GlobalRotScaleTrans): any rotation, scale down to 0.9, a Gaussian
+# translation of 0.5 m on each axis (map_layers.bev_augmentation_reach: to 8 standard deviations).
+# The loader refuses a BEV augmentation that could reach further.
 MAP_REACH_MIN_SCALE = 0.9
-MAP_REACH_MAX_SHIFT = 8 * math.hypot(0.5, 0.5)
+MAP_REACH_TRANSLATION_STD = (0.5, 0.5)
 
 
 def stored_map_half_size() -> float:
     """Half-size (m) of the square about the ego that a sample's stored geometry covers: every
     view of the larger grid (256, 102.4 m) that the augmentation above can reach."""
-    extent = max(GRID_200.extent, GRID_256.extent)
-    return reach_half_size(extent, MAP_REACH_MIN_SCALE, MAP_REACH_MAX_SHIFT)
+    return bev_augmentation_reach(max(GRID_200.extent, GRID_256.extent), MAP_REACH_MIN_SCALE, MAP_REACH_TRANSLATION_STD)
 
 
 def resolve_maps(mode: str, dataroot: str | Path, locations: Sequence[str], say=print) -> dict[str, MapExpansion] | None:
@@ -71,7 +70,7 @@ def map_attrs(capacity: MapCapacity, half_size: float, expansions: dict[str, Map
         "vertex_capacity": capacity.vertices,
         "ring_capacity": capacity.rings,
         "half_size": half_size,
-        "reach": {"min_scale": MAP_REACH_MIN_SCALE, "max_shift": MAP_REACH_MAX_SHIFT},
+        "reach": {"min_scale": MAP_REACH_MIN_SCALE, "max_shift": TRANSLATION_REACH_SIGMAS * math.hypot(*MAP_REACH_TRANSLATION_STD)},
         "files": {location: str(expansion.path) for location, expansion in sorted(expansions.items())},
         "view": "patch centre = ego x, y at t_ref; patch angle = yaw of the ego x axis; patch = the grid's extent",
     }

@@ -58,7 +58,7 @@ from car1_data.nuscenes.radar_accumulate import encode_radar_features
 from car1_data.nuscenes.radar_pcd import RadarFilter, radar_filter_by_name, radar_keep_mask
 from car1_data.training import radar_history
 from car1_data.store.layout import ProcessReaders, StoreTables, read_car1_attrs
-from car1_data.map_layers import local_map_from_arrays, map_view, rasterise_map_grids, reach_half_size
+from car1_data.map_layers import local_map_from_arrays, map_view, rasterise_map_grids, bev_augmentation_reach
 
 LABEL_GRIDS: tuple[BevGrid, ...] = (GRID_200, GRID_256)
 # "float32": ImageNet-normalised RGB, ready for the network; "uint8": RGB 0..255, 4x fewer
@@ -445,13 +445,13 @@ class Car1Dataset(Dataset):
         if np.array_equal(M, np.eye(4)) and not any(flips or ()):
             return {f"map_{grid.name}": self._row(f"map/{protocol}_{grid.name}", row) for grid in (GRID_200, GRID_256)}
         vertex_count, ring_count = int(self.tables.map_vertex_count[row]), int(self.tables.map_ring_count[row])
-        square = self._row("map/square", row)
+        square = self.tables.map_square[row]
         try:
             local = local_map_from_arrays({"map_square": square, "map_vertices": self._row("map/vertices", row)[:vertex_count],
                                            "map_rings": self._row("map/rings", row)[:ring_count]})
         except ValueError as err:
             raise Car1InputError(f"{self.store_path}: row {row} of map/rings: {err} (damaged store); prepare it again") from None
-        view = map_view(self._row("sample/ego_to_global", row), M, flips)
+        view = map_view(self.tables.ego_to_global[row], M, flips)
         # every cell the view shows must lie in the square the geometry was clipped to
         reach = (math.hypot(view.x - square[0], view.y - square[1]) + GRID_256.extent / view.scale * math.sqrt(0.5)
                  + MAP_DIVIDER_HALF_WIDTH)
@@ -474,8 +474,7 @@ def check_map_protocol(map_protocol: str | None, store_path: str, bev_aug: BevAu
         raise Car1InputError(f"{store_path}: this store has no map layers; prepare it again with car1 prepare --map on "
                              "(it needs <dataroot>/maps/expansion/<location>.json, the nuScenes map expansion v1.3)")
     if bev_aug is not None:
-        shift = 8 * math.hypot(*bev_aug.translation_std[:2])  # 8 standard deviations: never reached in practice
-        needed = reach_half_size(GRID_256.extent, bev_aug.scale_range[0], shift)
+        needed = bev_augmentation_reach(GRID_256.extent, bev_aug.scale_range[0], bev_aug.translation_std[:2])
         if needed > float(meta.get("half_size", 0.0)) + 1e-9:
             raise Car1InputError(f"{store_path}: its map geometry covers {meta.get('half_size')} m about the ego; the BEV "
                                  f"augmentation (scale from {bev_aug.scale_range[0]}, translation sd "
