@@ -8,7 +8,8 @@ world (1 scene, 7 radar sweeps, images at --image-scale 0.625 as CaR1 trains) wi
 expansion of real density written about its ego path (tests/map_crafting.write_city_map: city
 blocks of 120 m, 20 m roads, dividers with a node every metre), prepared with ``--map on``.
 Car1Dataset with the training augmentations (every sample re-rasterised at its augmented view
-from the stored geometry, both grids) under map_protocol None, ``bevfusion`` and ``exact``; the
+from the stored geometry) under map_protocol None, ``bevfusion`` and ``exact``, each on the grids
+`car1 train` loads for the `full` preset (the goal's case) and on both grids; the
 same samples and draws each time; samples per CPU second of the process (what a loader worker
 spends), best of ``--rounds`` passes taken in turns, after a warm-up pass. Writes its
 section of docs/benchmarks.md with --write.
@@ -85,31 +86,43 @@ def main(argv: list[str] | None = None) -> dict:
     cv2.setNumThreads(1)
     from car1_data.store.layout import read_whole_array
     from car1_data.training.dataset import Car1Dataset
+    from car1_model.network.config import preset
 
     with tempfile.TemporaryDirectory() as tmp:
         store = build_store(Path(tmp), args.samples)
         vertices = read_whole_array(store, "map/vertex_count")
         rings = read_whole_array(store, "map/ring_count")
-        per_second = rates({name: Car1Dataset(store, augment=True, map_protocol=name, image_dtype="uint8", seed=1)
-                            for name in (None, "bevfusion", "exact")}, args.samples, args.rounds)
-    base = per_second[None]
+        grids = preset("full").head_grids  # what `car1 train` loads for the authors' network
+        variants = {(None, ()): dict(map_protocol=None)}
+        for protocol in ("bevfusion", "exact"):
+            variants[(protocol, grids)] = dict(map_protocol=protocol, map_grids=grids)
+            variants[(protocol, ("200", "256"))] = dict(map_protocol=protocol, map_grids=("200", "256"))
+        per_second = rates({key: Car1Dataset(store, augment=True, image_dtype="uint8", seed=1, **options)
+                            for key, options in variants.items()}, args.samples, args.rounds)
+    base = per_second[(None, ())]
     lines = [
         "## Loader with map layers (bench/bench_loader_map.py)",
         "",
         f"{machine_line()}; one process, one thread; a synthetic world of {args.samples} samples (7 sweeps, images "
         f"at 0.625) with a map of real density about its path (city blocks; per sample {vertices.mean():.0f} vertices, "
         f"{rings.mean():.0f} rings of geometry within the stored 87.7 m), training augmentations (each sample's map "
-        f"rasterised at its augmented view, both grids); samples per CPU second, best of {args.rounds} passes taken in turns.",
+        f"rasterised at its augmented view on the grids it carries); samples per CPU second, best of {args.rounds} "
+        f"passes taken in turns. `car1 train` carries the map on the grids the model's heads predict on: "
+        f"{' and '.join(grids)} for `full` and `tiny` (main and aux heads on the 200 grid, as the authors'); a model "
+        "with a 256-grid aux head carries both.",
         "",
-        "| map layers | samples/s | vs maps off | goal |",
-        "| --- | --- | --- | --- |",
-        f"| off | {base:.2f} | 1.00x | |",
+        "| map layers | grids | samples/s | vs maps off | goal |",
+        "| --- | --- | --- | --- | --- |",
+        f"| off | | {base:.2f} | 1.00x | |",
     ]
-    for name in ("bevfusion", "exact"):
-        ratio = per_second[name] / base
-        lines.append(f"| `{name}` | {per_second[name]:.2f} | {ratio:.2f}x | >= 0.90x: {'met' if ratio >= 0.9 else 'NOT met'} |")
+    for (name, on), rate in per_second.items():
+        if name is None:
+            continue
+        ratio = rate / base
+        goal = f">= 0.90x: {'met' if ratio >= 0.9 else 'NOT met'}" if on == grids else "(a 256-grid aux head)"
+        lines.append(f"| `{name}` | {', '.join(on)} | {rate:.2f} | {ratio:.2f}x | {goal} |")
     publish("loader_map", "\n".join(lines), args.write)
-    return {"rates": per_second}
+    return {"rates": {f"{name}@{'+'.join(on)}" if name else "off": rate for (name, on), rate in per_second.items()}}
 
 
 if __name__ == "__main__":

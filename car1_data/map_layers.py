@@ -105,7 +105,8 @@ def local_map(expansion: MapExpansion, x: float, y: float, half_size: float | No
     """The records whose geometry meets the axis-aligned square of half-size ``half_size``
     metres about global (x, y), clipped to it (shapely ``intersection``, as the devkit clips);
     ``half_size`` None: every record, unclipped. Polygons of layers other than drivable_area that
-    shapely finds invalid are left out, as the devkit leaves them out. What the clip leaves of
+    shapely finds invalid are left out, as the devkit leaves them out; the clipped polygons are
+    all valid (the overlay's output: checked). What the clip leaves of
     lower dimension (a point where a line touches the square) is dropped."""
     if half_size is None or not math.isfinite(half_size):
         items = np.arange(expansion.num_items, dtype=np.int64)
@@ -130,6 +131,15 @@ def local_map(expansion: MapExpansion, x: float, y: float, half_size: float | No
                 f"{expansion.path}: {MAP_LAYERS[expansion.item_layer[items[bad]]]} record "
                 f"{expansion.item_token[items[bad]].decode()} cannot be clipped ({err}); the record's polygon is broken: "
                 "re-download the map expansion v1.3") from None
+        # GEOS's overlay returns valid polygons whenever it succeeds, even from invalid input;
+        # the loader relies on it (_bevfusion_geometry), so a clip that did not is refused here
+        drivable = np.flatnonzero(expansion.item_layer[items] == MAP_LAYERS.index("drivable_area"))
+        invalid = drivable[~shapely.is_valid(pieces[drivable])]
+        if len(invalid):
+            raise Car1InputError(
+                f"{expansion.path}: drivable_area record {expansion.item_token[items[invalid[0]]].decode()}: its clip to "
+                f"the square about ({x:.1f}, {y:.1f}) is not a valid polygon; the record's polygon is broken: "
+                "re-download the map expansion v1.3")
     vertices, rings = _ring_table(pieces, expansion.item_layer[items], items)
     return LocalMap(float(x), float(y), float(half_size), vertices, rings)
 
@@ -292,8 +302,11 @@ def _flipped(masks: np.ndarray, view: MapView) -> np.ndarray:
 def _affine_coords(coords: np.ndarray, a: float, b: float, d: float, e: float, xoff: float, yoff: float) -> np.ndarray:
     """x' = a x + b y + xoff, y' = d x + e y + yoff on (N, 2) coordinates, in the order of
     operations of shapely.affinity.affine_transform (so the same doubles come out)."""
-    x, y = coords.T
-    return np.stack([a * x + b * y + xoff, d * x + e * y + yoff]).T
+    x, y = coords[:, 0], coords[:, 1]
+    out = np.empty((len(coords), 2))
+    out[:, 0] = a * x + b * y + xoff
+    out[:, 1] = d * x + e * y + yoff
+    return out
 
 
 def _affine(geoms: np.ndarray, *matrix: float) -> np.ndarray:
@@ -324,15 +337,30 @@ def _canvas_coords(coords: np.ndarray, view: MapView, patch: float, canvas: int)
 
 
 def _to_patch_origin(coords: np.ndarray, view: MapView) -> np.ndarray:
-    """The devkit's rotation by −angle about the view's centre, then its move to the origin."""
-    x, y = view.x, view.y
-    return _affine_coords(_affine_coords(coords, *_rotation_about(-view.angle_degrees, x, y)), 1.0, 0.0, 0.0, 1.0, -x, -y)
+    """The devkit's rotation by −angle about the view's centre, then its move to the origin,
+    fused: its second step's matrix is the identity, so ``1.0 x + 0.0 y + xoff`` is ``x + xoff``
+    exactly (the same doubles as the two steps of :func:`_affine_coords`)."""
+    a, b, d, e, xoff, yoff = _rotation_about(-view.angle_degrees, view.x, view.y)
+    x, y = coords[:, 0], coords[:, 1]
+    out = np.empty((len(coords), 2))
+    u, v = out[:, 0], out[:, 1]
+    np.multiply(x, a, out=u)
+    u += b * y
+    u += xoff
+    u += -view.x
+    np.multiply(x, d, out=v)
+    v += e * y
+    v += yoff
+    v += -view.y
+    return out
 
 
 def _patch_to_canvas(coords: np.ndarray, patch: float, canvas: int) -> np.ndarray:
-    """The devkit's shift by half the patch, then its scale to the canvas."""
-    shifted = _affine_coords(coords, 1.0, 0.0, 0.0, 1.0, -0.0 + patch / 2.0, -0.0 + patch / 2.0)
-    return _affine_coords(shifted, canvas / patch, 0.0, 0.0, canvas / patch, 0.0, 0.0)
+    """The devkit's shift by half the patch, then its scale to the canvas, fused as
+    :func:`_to_patch_origin` (``k x + 0.0 y + 0.0`` is ``k x`` exactly)."""
+    out = coords + (-0.0 + patch / 2.0)
+    out *= canvas / patch
+    return out
 
 
 def _pieces(local: LocalMap, polygon: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -373,7 +401,7 @@ class _BevfusionGeometry:
     polygons: np.ndarray
     polygon_layers: np.ndarray
     polygon_bounds: np.ndarray
-    polygon_valid: np.ndarray  # shapely's is_valid (drivable_area's; the other layers' invalid polygons are not stored)
+    polygon_valid: np.ndarray  # shapely's is_valid (drivable_area's unclipped; the other layers' invalid polygons are not kept)
     line_points: np.ndarray
     segment_start: np.ndarray
 
@@ -384,32 +412,71 @@ def _bevfusion_geometry(local: LocalMap) -> _BevfusionGeometry:
     idx, ring = _ring_vertex_index(lines)
     valid = np.ones(len(polygons), dtype=bool)
     drivable = layers == MAP_LAYERS.index("drivable_area")
-    if drivable.any():
+    if drivable.any() and not math.isfinite(local.half_size):  # a clipped LocalMap's polygons are valid (local_map)
         valid[drivable] = shapely.is_valid(polygons[drivable])
     return _BevfusionGeometry(polygons, layers, shapely.bounds(polygons).reshape(-1, 4), valid, local.vertices[idx],
                               np.flatnonzero(ring[:-1] == ring[1:]))
 
 
-def _to_canvas(geoms: np.ndarray, view: MapView, patch: float, canvas: int) -> tuple[np.ndarray, np.ndarray]:
-    """The devkit's chain from global geometry to canvas pixels; returns (geometries, which of
-    the inputs they are), the empty ones dropped where the devkit drops them."""
-    h = w = patch
-    rotated_patch = _rotated_patch(view, patch)
+@dataclass(frozen=True)
+class _Patches:
+    """The devkit's patch of each grid rasterised at one view: its side (metres, ``sides``), its
+    canvas (cells), and the patch rotated by the view's angle about its centre (``rotated``,
+    prepared), one entry per grid."""
+
+    sides: np.ndarray
+    canvases: np.ndarray
+    rotated: np.ndarray
+
+
+def _patches(view: MapView, grids: tuple[BevGrid, ...]) -> _Patches:
+    sides = np.array([view.patch_size(grid) for grid in grids], dtype=np.float64)
+    rotated = np.empty(len(grids), dtype=object)
+    rotated[:] = [_rotated_patch(view, float(side)) for side in sides]
+    return _Patches(sides, np.array([grid.size for grid in grids], dtype=np.int64), rotated)
+
+
+def _transform_each(geoms: np.ndarray, grid_of: np.ndarray, transformation) -> np.ndarray:
+    """shapely.transform of ``geoms`` with ``transformation(coords, grid of each coordinate)``:
+    one call for the geometries of every grid (the same doubles as one call per grid)."""
+    out = np.array(geoms, dtype=object)  # set_coordinates writes into this copy
+    coords, which = shapely.get_coordinates(out, return_index=True)
+    return shapely.set_coordinates(out, transformation(coords, grid_of[which]))
+
+
+def _patch_to_canvas_each(coords: np.ndarray, patches: _Patches, grid_of_coord: np.ndarray) -> np.ndarray:
+    """:func:`_patch_to_canvas` with each coordinate's own grid (the same operations elementwise)."""
+    if len(patches.sides) == 1:
+        return _patch_to_canvas(coords, float(patches.sides[0]), int(patches.canvases[0]))
+    side, canvas = patches.sides[grid_of_coord, None], patches.canvases[grid_of_coord, None]
+    out = coords + (-0.0 + side / 2.0)
+    out *= canvas / side
+    return out
+
+
+def _to_canvas(geoms: np.ndarray, grid_of: np.ndarray, view: MapView, patches: _Patches) -> tuple[np.ndarray, np.ndarray]:
+    """The devkit's chain from global geometry to canvas pixels, geometry k on grid
+    ``grid_of[k]``, every grid in the same shapely calls; returns (geometries, which of the
+    inputs they are), the empty ones dropped where the devkit drops them."""
     # a piece in the patch's interior is its own intersection with it (no edge crosses, so the
     # overlay gives its very vertices back): the overlay, the slow step, only where an edge crosses
-    clipped = geoms.copy()
-    crossing = ~shapely.contains_properly(rotated_patch, geoms)
-    clipped[crossing] = shapely.intersection(geoms[crossing], rotated_patch)
+    clipped = np.array(geoms, dtype=object)
+    rotated = patches.rotated[grid_of]
+    crossing = ~shapely.contains_properly(rotated, geoms)
+    clipped[crossing] = shapely.intersection(geoms[crossing], rotated[crossing])
     kept = np.flatnonzero(~shapely.is_empty(clipped))
     # each shapely.transform call rebuilds every geometry: the devkit's steps applied in turn
     # within one call give the same doubles
     local = shapely.transform(clipped[kept], lambda coords: _to_patch_origin(coords, view))
+    half = patches.sides[grid_of[kept]] / 2.0
     bounds = shapely.bounds(local)  # likewise for the devkit's second clip, to the axis-aligned patch
-    crossing = (bounds[:, 0] < -w / 2.0) | (bounds[:, 1] < -h / 2.0) | (bounds[:, 2] > w / 2.0) | (bounds[:, 3] > h / 2.0)
-    local[crossing] = shapely.intersection(local[crossing], shapely.box(-w / 2.0, -h / 2.0, w / 2.0, h / 2.0))
+    crossing = (bounds[:, 0] < -half) | (bounds[:, 1] < -half) | (bounds[:, 2] > half) | (bounds[:, 3] > half)
+    if crossing.any():
+        h = half[crossing]
+        local[crossing] = shapely.intersection(local[crossing], shapely.box(-h, -h, h, h))
     again = ~shapely.is_empty(local)
     local, kept = local[again], kept[again]
-    return shapely.transform(local, lambda coords: _patch_to_canvas(coords, patch, canvas)), kept
+    return _transform_each(local, grid_of[kept], lambda coords, g: _patch_to_canvas_each(coords, patches, g)), kept
 
 
 # a point this far (metres) inside the patch is inside it for shapely too (its rotation errs by ~1e-13 m)
@@ -445,6 +512,28 @@ def _inside_runs(geometry: _BevfusionGeometry, inside: np.ndarray, view: MapView
     return np.split(pixels, np.cumsum(run_points)[:-1])
 
 
+def _crossing_lines(geometry: _BevfusionGeometry, crossing: list[np.ndarray], view: MapView,
+                    patches: _Patches) -> list[list[np.ndarray]]:
+    """Per grid, the canvas polylines (int32, truncated) of the divider segments that may meet
+    its patch's boundary (``crossing[g]``, indices into segment_start), each a 2-point line
+    through the devkit's clips, every grid in the same shapely calls."""
+    lines: list[list[np.ndarray]] = [[] for _ in crossing]
+    ends = geometry.segment_start[np.concatenate(crossing)]
+    if not len(ends):
+        return lines
+    grid_of = np.repeat(np.arange(len(crossing)), [len(c) for c in crossing])
+    segments = shapely.linestrings(np.stack([geometry.line_points[ends], geometry.line_points[ends + 1]], axis=1))
+    pixels, kept = _to_canvas(segments, grid_of, view, patches)
+    parts, part_of = shapely.get_parts(pixels, return_index=True)
+    keep = (shapely.get_type_id(parts) == _LINESTRING) & ~shapely.is_empty(parts)
+    parts, part_grid = parts[keep], grid_of[kept[part_of[keep]]]
+    coords, line_of_coord = shapely.get_coordinates(parts, return_index=True)
+    for line, grid in zip(np.split(coords.astype(np.int32), np.cumsum(np.bincount(line_of_coord, minlength=len(parts)))[:-1]),
+                          part_grid.tolist()):
+        lines[grid].append(line)
+    return lines
+
+
 def _polygons_meeting(geometry: _BevfusionGeometry, view: MapView, patch: float) -> np.ndarray:
     """The polygon pieces whose bounds meet those of the rotated patch (the others' intersection is empty)."""
     lo, hi = geometry.polygon_bounds[:, :2], geometry.polygon_bounds[:, 2:]
@@ -453,12 +542,16 @@ def _polygons_meeting(geometry: _BevfusionGeometry, view: MapView, patch: float)
                           & (lo[:, 1] <= view.y + reach) & (hi[:, 1] >= view.y - reach))
 
 
-def rasterise_bevfusion(local: LocalMap, view: MapView, grid: BevGrid,
-                        geometry: _BevfusionGeometry | None = None) -> np.ndarray:
+def rasterise_bevfusion(local: LocalMap, view: MapView, grid: BevGrid) -> np.ndarray:
     """(6, n, n) uint8 in MAP_CLASSES order, ``[class, i, j]``: the devkit's get_map_mask at
     ``view`` on ``grid`` (module docstring), transposed to car1's cells, then flipped as the view
-    says. ``geometry``: ``local`` as :func:`_bevfusion_geometry` gives it (built once for both
-    grids of a sample).
+    says (:func:`rasterise_bevfusion_grids` on one grid)."""
+    return rasterise_bevfusion_grids(local, view, (grid,))[0]
+
+
+def rasterise_bevfusion_grids(local: LocalMap, view: MapView, grids: tuple[BevGrid, ...]) -> list[np.ndarray]:
+    """:func:`rasterise_bevfusion` on each of ``grids``, the shapely work of every grid done in
+    the same calls (the sample's geometry built once, each shapely call's fixed cost paid once).
 
     Dividers: the segments that may meet the patch's boundary go through the devkit's clips (one
     shapely call per operation; a segment as a 2-point line), the segments strictly inside it
@@ -467,40 +560,37 @@ def rasterise_bevfusion(local: LocalMap, view: MapView, grid: BevGrid,
     crossing point from the one segment and patch edge it lies on), and cv2.polylines of a line
     draws the union of what it draws for its pieces (each segment a 2-pixel band with a round cap
     at both of its vertices). Polygons: see :func:`_polygon_pixels`."""
-    _check_grid(grid)
-    n = grid.size
-    geometry = _bevfusion_geometry(local) if geometry is None else geometry
-    patch = view.patch_size(grid)
-    canvas = np.zeros((len(MAP_CLASSES), n, n), dtype=np.uint8)  # the devkit's [class, row = local y, col = local x]
-    fills = _polygon_pixels(geometry, view, patch, n)
-    for piece in sorted(fills):  # per record piece, in map order: its exteriors filled with 1 in one call, then its holes with 0
-        mask = canvas[_LAYER_CLASS[geometry.polygon_layers[piece]]]
-        exteriors, holes = fills[piece]
-        if exteriors:
-            cv2.fillPoly(mask, exteriors, 1)
-        if holes:
-            cv2.fillPoly(mask, holes, 0)
-    inside, crossing = _split_segments(geometry, view, patch)
-    ends = geometry.segment_start[crossing]
-    lines = _inside_runs(geometry, inside, view, patch, n)
-    if len(ends):
-        segments = shapely.linestrings(np.stack([geometry.line_points[ends], geometry.line_points[ends + 1]], axis=1))
-        pixels, _ = _to_canvas(segments, view, patch, n)
-        parts = shapely.get_parts(pixels)
-        parts = parts[(shapely.get_type_id(parts) == _LINESTRING) & ~shapely.is_empty(parts)]
-        coords, line_of_coord = shapely.get_coordinates(parts, return_index=True)
-        lines += np.split(coords.astype(np.int32), np.cumsum(np.bincount(line_of_coord, minlength=len(parts)))[:-1])
-    if lines:  # every divider piece 2 px wide, from truncated coordinates (the union: one call)
-        cv2.polylines(canvas[MAP_CLASSES.index("divider")], lines, False, 1, 2)
-    out = np.empty_like(canvas)
-    for c in range(len(MAP_CLASSES)):
-        cv2.transpose(canvas[c], dst=out[c])  # [row = local y, col = local x] -> car1's [i = x, j = y]
-    return _flipped(out, view)
+    for grid in grids:
+        _check_grid(grid)
+    geometry = _bevfusion_geometry(local)
+    patches = _patches(view, grids)
+    fills = _polygon_pixels(geometry, view, patches)
+    split = [_split_segments(geometry, view, float(side)) for side in patches.sides]
+    crossing_lines = _crossing_lines(geometry, [crossing for _, crossing in split], view, patches)
+    out = []
+    for g, grid in enumerate(grids):
+        n = grid.size
+        canvas = np.zeros((len(MAP_CLASSES), n, n), dtype=np.uint8)  # the devkit's [class, row = local y, col = local x]
+        for piece in sorted(fills[g]):  # per record piece, in map order: its exteriors filled with 1 in one call, then its holes with 0
+            mask = canvas[_LAYER_CLASS[geometry.polygon_layers[piece]]]
+            exteriors, holes = fills[g][piece]
+            if exteriors:
+                cv2.fillPoly(mask, exteriors, 1)
+            if holes:
+                cv2.fillPoly(mask, holes, 0)
+        lines = _inside_runs(geometry, split[g][0], view, float(patches.sides[g]), n) + crossing_lines[g]
+        if lines:  # every divider piece 2 px wide, from truncated coordinates (the union: one call)
+            cv2.polylines(canvas[MAP_CLASSES.index("divider")], lines, False, 1, 2)
+        raster = np.empty_like(canvas)
+        for c in range(len(MAP_CLASSES)):
+            cv2.transpose(canvas[c], dst=raster[c])  # [row = local y, col = local x] -> car1's [i = x, j = y]
+        out.append(_flipped(raster, view))
+    return out
 
 
-def _polygon_pixels(geometry: _BevfusionGeometry, view: MapView, patch: float, canvas: int) -> dict[int, tuple[list, list]]:
-    """piece -> (exterior rings, hole rings) in canvas pixels (int32, rounded half to even as the
-    devkit's np.array(coords).round()) of the polygon pieces the patch meets.
+def _polygon_pixels(geometry: _BevfusionGeometry, view: MapView, patches: _Patches) -> list[dict[int, tuple[list, list]]]:
+    """Per grid, piece -> (exterior rings, hole rings) in canvas pixels (int32, rounded half to
+    even as the devkit's np.array(coords).round()) of the polygon pieces its patch meets.
 
     Pieces inside the patch and invalid ones (drivable_area's, which the devkit draws) take the
     devkit's chain as it is (:func:`_to_canvas`). A valid piece that crosses the patch's boundary
@@ -515,23 +605,36 @@ def _polygon_pixels(geometry: _BevfusionGeometry, view: MapView, patch: float, c
     between the edges met on a row), not of how they chain into rings, their direction or first
     vertex, and both clippers keep as holes exactly P's holes inside the patch untouched. The
     devkit's second clip, to the axis-aligned patch after the rotation, then has nothing to cut."""
-    near = _polygons_meeting(geometry, view, patch)
-    if not len(near):
-        return {}
-    pieces = geometry.polygons[near]
-    crossing = ~shapely.contains_properly(_rotated_patch(view, patch), pieces) & geometry.polygon_valid[near]
-    pixels, piece_of = [], []
+    near = [_polygons_meeting(geometry, view, float(side)) for side in patches.sides]
+    pieces = np.concatenate(near)
+    fills: list[dict[int, tuple[list, list]]] = [{} for _ in near]
+    if not len(pieces):
+        return fills
+    grid_of = np.repeat(np.arange(len(near)), [len(k) for k in near])
+    polygons = geometry.polygons[pieces]
+    crossing = ~shapely.contains_properly(patches.rotated[grid_of], polygons) & geometry.polygon_valid[pieces]
+    pixels, piece_of, piece_grid = [], [], []
     if (~crossing).any():
-        drawn, kept = _to_canvas(pieces[~crossing], view, patch, canvas)
+        drawn, kept = _to_canvas(polygons[~crossing], grid_of[~crossing], view, patches)
         pixels.append(drawn)
-        piece_of.append(near[~crossing][kept])
+        piece_of.append(pieces[~crossing][kept])
+        piece_grid.append(grid_of[~crossing][kept])
     if crossing.any():
-        local = shapely.transform(pieces[crossing], lambda coords: _to_patch_origin(coords, view))
-        clipped = shapely.clip_by_rect(local, -patch / 2.0, -patch / 2.0, patch / 2.0, patch / 2.0)
+        # the rotation into the patch's frame is the same for every grid: done once per piece
+        cut, cut_of = np.unique(pieces[crossing], return_inverse=True)
+        local = shapely.transform(geometry.polygons[cut], lambda coords: _to_patch_origin(coords, view))[cut_of.ravel()]
+        cut_grid = grid_of[crossing]
+        clipped = np.empty(len(local), dtype=object)
+        for g, side in enumerate(patches.sides.tolist()):
+            on = cut_grid == g
+            if on.any():
+                clipped[on] = shapely.clip_by_rect(local[on], -side / 2.0, -side / 2.0, side / 2.0, side / 2.0)
         kept = np.flatnonzero(~shapely.is_empty(clipped))
-        pixels.append(shapely.transform(clipped[kept], lambda coords: _patch_to_canvas(coords, patch, canvas)))
-        piece_of.append(near[crossing][kept])
-    return _rings_in_pixels(np.concatenate(pixels), np.concatenate(piece_of))
+        pixels.append(_transform_each(clipped[kept], cut_grid[kept], lambda coords, g: _patch_to_canvas_each(coords, patches, g)))
+        piece_of.append(pieces[crossing][kept])
+        piece_grid.append(cut_grid[kept])
+    _rings_in_pixels(np.concatenate(pixels), np.concatenate(piece_of), np.concatenate(piece_grid), fills)
+    return fills
 
 
 def _rotated_patch(view: MapView, patch: float):
@@ -542,21 +645,21 @@ def _rotated_patch(view: MapView, patch: float):
     return rotated
 
 
-def _rings_in_pixels(pixels: np.ndarray, piece_of: np.ndarray) -> dict[int, tuple[list, list]]:
-    """piece -> (exterior rings, hole rings) of canvas-pixel geometries (``pixels``, of the
-    pieces ``piece_of``), their polygon parts' vertices rounded half to even to int32."""
+def _rings_in_pixels(pixels: np.ndarray, piece_of: np.ndarray, grid_of: np.ndarray,
+                     fills: list[dict[int, tuple[list, list]]]) -> None:
+    """Into ``fills[grid]``: piece -> (exterior rings, hole rings) of canvas-pixel geometries
+    (``pixels``, of the pieces ``piece_of`` on the grids ``grid_of``), their polygon parts'
+    vertices rounded half to even to int32."""
     parts, part_of = shapely.get_parts(pixels, return_index=True)
     keep = (shapely.get_type_id(parts) == _POLYGON) & ~shapely.is_empty(parts)
-    parts, part_piece = parts[keep], piece_of[part_of[keep]]
+    parts, part_piece, part_grid = parts[keep], piece_of[part_of[keep]], grid_of[part_of[keep]]
     rings, ring_part = shapely.get_rings(parts, return_index=True)
     coords, ring_of_coord = shapely.get_coordinates(rings, return_index=True)
     points = np.round(coords).astype(np.int32)
     ring_points = np.split(points, np.cumsum(np.bincount(ring_of_coord, minlength=len(rings)))[:-1])
     is_exterior = np.append(True, ring_part[1:] != ring_part[:-1])
-    fills: dict[int, tuple[list, list]] = {}
-    for r, piece in enumerate(part_piece[ring_part].tolist()):
-        fills.setdefault(piece, ([], []))[0 if is_exterior[r] else 1].append(ring_points[r])
-    return fills
+    for r, (piece, grid) in enumerate(zip(part_piece[ring_part].tolist(), part_grid[ring_part].tolist())):
+        fills[grid].setdefault(piece, ([], []))[0 if is_exterior[r] else 1].append(ring_points[r])
 
 
 # --------------------------------------------------------------------------- exact
@@ -674,13 +777,12 @@ def rasterise_map(local: LocalMap, view: MapView, grid: BevGrid, protocol: str) 
 
 
 def rasterise_map_grids(local: LocalMap, view: MapView, grids: tuple[BevGrid, ...], protocol: str) -> list[np.ndarray]:
-    """The LocalMap on each of ``grids`` at ``view`` under ``protocol``; ``bevfusion`` builds the
-    sample's shapely geometry once for all of them."""
+    """The LocalMap on each of ``grids`` at ``view`` under ``protocol``; ``bevfusion`` does the
+    shapely work of all of them at once (:func:`rasterise_bevfusion_grids`)."""
     if protocol not in MAP_RASTERISERS:
         raise Car1InputError(f"map protocol {protocol!r}: known protocols are {', '.join(MAP_RASTERISERS)}")
     if protocol == "bevfusion":
-        geometry = _bevfusion_geometry(local)
-        return [rasterise_bevfusion(local, view, grid, geometry) for grid in grids]
+        return rasterise_bevfusion_grids(local, view, grids)
     return [MAP_RASTERISERS[protocol](local, view, grid) for grid in grids]
 
 

@@ -375,3 +375,27 @@ def test_a_view_that_only_dividers_reach(tmp_path):
         assert masks[MAP_CLASSES.index("divider")].any() and not masks[:5].any()
         exact = rasterise_exact(local, view, grid)
         assert exact[MAP_CLASSES.index("divider")].any() and not exact[:5].any()
+
+
+def test_a_clip_that_is_not_a_valid_polygon_is_named(tmp_path, monkeypatch):
+    """The loader takes a clipped LocalMap's polygons as valid (GEOS's overlay output always is:
+    a self-touching ring, a spike, a hole outside its shell all clip to valid polygons), so
+    local_map refuses a clip that is not, naming the record; shapely.is_valid is made to say so
+    here, since GEOS gives no such clip."""
+    from car1_data import map_layers
+    from car1_data.errors import Car1InputError
+    from tests.map_crafting import MapBuilder
+
+    b = MapBuilder()
+    self_touching = b.drivable_area([([(0.0, 0.0), (10.0, 0.0), (10.0, 10.0), (5.0, 0.0), (0.0, 10.0)], [])])
+    path = b.write(tmp_path)
+    expansion = read_map_expansion(tmp_path, "boston-seaport")
+    assert expansion.invalid_drivable_area() == [self_touching]
+    local = local_map(expansion, 5.0, 5.0, 40.0)  # GEOS clips it into valid polygons
+    pieces, _, _ = map_layers._pieces(local, polygon=True)
+    assert len(pieces) and shapely.is_valid(pieces).all()
+    monkeypatch.setattr(map_layers.shapely, "is_valid", lambda geoms: np.zeros(len(geoms), dtype=bool))
+    with pytest.raises(Car1InputError) as info:
+        local_map(expansion, 5.0, 5.0, 40.0)
+    message = str(info.value)
+    assert str(path) in message and f"drivable_area record {self_touching}" in message and "not a valid polygon" in message

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import shapely
 
-from car1_data.conventions import GRID_200, GRID_256, MAP_CLASSES, MAP_DIVIDER_HALF_WIDTH, MAP_LAYERS
+from car1_data.conventions import GRID_200, GRID_256, MAP_CLASSES, MAP_DIVIDER_HALF_WIDTH, MAP_LAYERS, MAP_PROTOCOLS
 from car1_data.errors import Car1InputError
 from car1_data.map_layers import map_view
 from car1_data.store.layout import read_car1_attrs, read_whole_array
@@ -223,6 +223,31 @@ def test_unaugmented_samples_read_the_stored_layers(map_store):
         assert sample[f"map_{grid.name}"].shape == (len(MAP_CLASSES), grid.size, grid.size)
         np.testing.assert_array_equal(sample[f"map_{grid.name}"], read_whole_array(map_store, f"map/exact_{grid.name}")[row])
     assert "map_200" not in Car1Dataset(map_store, augment=False)[2]
+
+
+@pytest.mark.parametrize("protocol", MAP_PROTOCOLS)
+def test_map_grids_carry_the_same_layers_on_fewer_grids(map_store, protocol):
+    """Car1Dataset(map_grids=("200",)), as the trainer asks for a model whose heads all predict
+    on the 200 grid: the augmented sample's map_200 is the one the two-grid dataset gives (the
+    same draws), and map_256 is not computed."""
+    both = Car1Dataset(map_store, augment=True, map_protocol=protocol, seed=4)
+    one = Car1Dataset(map_store, augment=True, map_protocol=protocol, seed=4, map_grids=("200",))
+    for index in (1, 6):
+        a, b = both[index], one[index]
+        assert "map_256" in a and "map_256" not in b
+        np.testing.assert_array_equal(a["map_200"], b["map_200"])
+        assert a["map_200"].any()
+    with pytest.raises(Car1InputError, match="map_grids"):
+        Car1Dataset(map_store, map_protocol=protocol, map_grids=("300",))
+    with pytest.raises(Car1InputError, match="map_grids"):
+        Car1Dataset(map_store, map_protocol=protocol, map_grids=())
+
+
+def test_head_grids_name_the_grids_the_heads_predict_on():
+    from car1_model.network.config import preset
+
+    assert preset("full").head_grids == ("200",) and preset("tiny").head_grids == ("200",)
+    assert preset("tiny", head={"aux_grid": 256}).head_grids == ("200", "256")
 
 
 def test_a_store_without_maps_is_refused_naming_the_fix(no_map_cache):

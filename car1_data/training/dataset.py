@@ -99,7 +99,9 @@ class Car1Dataset(Dataset):
     ``map_256`` (6, n, n) uint8 in MAP_CLASSES order, in the cells of ``target_*``: the store's
     rasters for a sample as stored, else rasterised from its stored map geometry at the
     augmented view (a store prepared without map layers is refused, naming ``--map on``);
-    None: no map layers.
+    None: no map layers. ``map_grids``: the grids whose map layers samples carry (names of
+    GRID_200 / GRID_256; the trainer asks only for those its model's heads predict on: an
+    augmented sample's rasterisation is a per-grid cost).
 
     An index is a position (int) or an ``(epoch, position)`` pair; the loader's sampler sends
     pairs so persistent workers see the current epoch without being told.
@@ -111,7 +113,8 @@ class Car1Dataset(Dataset):
                  image_dtype: str = "float32", warp_images: bool = True, label_protocol: str = "exact",
                  extra_label_protocols: Sequence[str] = (), modality_dropout: float = 0.0,
                  corruption: Corruption | None = None, radar_sweeps: int | None = None,
-                 sweep_dropout: float = 0.0, map_protocol: str | None = None):
+                 sweep_dropout: float = 0.0, map_protocol: str | None = None,
+                 map_grids: Sequence[str] = (GRID_200.name, GRID_256.name)):
         self.store_path = str(store_path)
         self.modality_dropout = check_modality_dropout(modality_dropout)
         self.corruption = corruption
@@ -143,6 +146,7 @@ class Car1Dataset(Dataset):
         self.tables = StoreTables.read(self.store_path)
         # map layers (map_200, map_256) under this protocol; None: none
         self.map_protocol = check_map_protocol(map_protocol, self.store_path, bev_aug if self.augment else None)
+        self.map_grids = check_map_grids(map_grids)
         try:
             self.label_protocol = protocol_by_name(label_protocol)
             self.extra_label_protocols = tuple(protocol_by_name(name) for name in extra_label_protocols)
@@ -438,12 +442,13 @@ class Car1Dataset(Dataset):
 
 
     def map_layers(self, row: int, M: np.ndarray, flips: tuple[bool, bool] | None = None) -> dict[str, np.ndarray]:
-        """``map_200`` and ``map_256`` (6, n, n) uint8 of a store row under the dataset's map
-        protocol, in the cells of ``target_*``: as stored under the identity, else rasterised
-        from the stored geometry at the view M gives (``flips``: those M was built with)."""
+        """``map_<grid>`` (6, n, n) uint8 of a store row on each of the dataset's map grids under
+        its map protocol, in the cells of ``target_*``: as stored under the identity, else
+        rasterised from the stored geometry at the view M gives (``flips``: those M was built with)."""
         protocol = self.map_protocol
+        grids = tuple(grid for grid in (GRID_200, GRID_256) if grid.name in self.map_grids)
         if np.array_equal(M, np.eye(4)) and not any(flips or ()):
-            return {f"map_{grid.name}": self._row(f"map/{protocol}_{grid.name}", row) for grid in (GRID_200, GRID_256)}
+            return {f"map_{grid.name}": self._row(f"map/{protocol}_{grid.name}", row) for grid in grids}
         vertex_count, ring_count = int(self.tables.map_vertex_count[row]), int(self.tables.map_ring_count[row])
         square = self.tables.map_square[row]
         try:
@@ -458,8 +463,17 @@ class Car1Dataset(Dataset):
         if reach > square[2]:
             raise Car1InputError(f"{self.store_path}: row {row}: this BEV augmentation reaches {reach:.1f} m from the "
                                  f"ego, the store's map geometry {square[2]:.1f} m; use smaller BEV augmentation ranges")
-        grids = (GRID_200, GRID_256)
         return {f"map_{grid.name}": layers for grid, layers in zip(grids, rasterise_map_grids(local, view, grids, protocol))}
+
+
+def check_map_grids(map_grids: Sequence[str]) -> tuple[str, ...]:
+    """``map_grids`` as a tuple of grid names, refused in one line unless a non-empty subset of
+    the 200 and 256 grids."""
+    names = (GRID_200.name, GRID_256.name)
+    grids = tuple(str(name) for name in map_grids)
+    if not grids or any(name not in names for name in grids) or len(set(grids)) < len(grids):
+        raise Car1InputError(f"map_grids {list(map_grids)}: choose one or both of {', '.join(names)}")
+    return grids
 
 
 def check_map_protocol(map_protocol: str | None, store_path: str, bev_aug: BevAugConfig | None) -> str | None:

@@ -301,6 +301,11 @@ class CaR1Config:
     def predicts_map(self) -> bool:
         return self.task in ("map", "multitask")
 
+    @property
+    def head_grids(self) -> tuple[str, ...]:
+        """The BEV grids (names: "200", "256") the heads predict on: the main heads' 200 and the aux heads' own."""
+        return ("200",) if self.head.aux_grid == 200 else ("200", "256")
+
 
 # --------------------------------------------------------------------------- presets (data)
 

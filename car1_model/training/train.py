@@ -162,19 +162,19 @@ def build_loader(path: Path, *, augment: bool, batch_size: int, shuffle: bool, d
                  label_protocol: str = "exact", extra_label_protocols: tuple[str, ...] = (),
                  sample_indices: list[int] | None = None, modality_dropout: float = 0.0, corruption=None,
                  radar_sweeps: int | None = None, sweep_dropout: float = 0.0, bev_aug: BevAugConfig = BevAugConfig(),
-                 map_protocol: str | None = None):
+                 map_protocol: str | None = None, map_grids: tuple[str, ...] = ("200", "256")):
     """Dataset and loader over a store; ``limit`` keeps the first N valid samples (of
     ``sample_indices`` when given: positions among the store's valid samples). Images come as
     uint8 network inputs (the model normalises them on its device), or with ``warp_on_device``
     as the decoded stored images (``finish_images`` warps them there). Labels follow
     ``label_protocol`` (Car1Dataset); ``modality_dropout`` and ``corruption``: Car1Dataset's; ``radar_sweeps`` and
     ``sweep_dropout`` limit the radar history (Car1Dataset); ``bev_aug`` is drawn from when ``augment``;
-    ``map_protocol``: samples carry the map layers under it (map_200 / map_256; Car1Dataset)."""
+    ``map_protocol``: samples carry the map layers under it on ``map_grids`` (map_200 / map_256; Car1Dataset)."""
     options = dict(augment=augment, image_aug=image_aug_for_input_scale(input_scale), bev_aug=bev_aug, radar_filter=radar_filter,
                    seed=seed, image_dtype="uint8", warp_images=not warp_on_device, label_protocol=label_protocol,
                    extra_label_protocols=extra_label_protocols, modality_dropout=modality_dropout,
                    corruption=corruption, radar_sweeps=radar_sweeps, sweep_dropout=sweep_dropout,
-                   map_protocol=map_protocol)
+                   map_protocol=map_protocol, map_grids=map_grids)
     dataset = Car1Dataset(path, sample_indices=sample_indices, **options)
     if limit is not None and limit < len(dataset):
         kept = range(limit) if sample_indices is None else list(sample_indices)[:limit]
@@ -596,7 +596,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     # without the map layers a map task needs is refused here, before anything is written)
     common = dict(workers=cfg.workers, seed=cfg.seed, radar_filter=cfg.radar_filter, input_scale=cfg.input_scale,
                   label_protocol=cfg.label_protocol, rank=rank, world_size=world, warp_on_device=warp_on_device,
-                  worker_type=cfg.loader, map_protocol=cfg.map_labels)
+                  worker_type=cfg.loader, map_protocol=cfg.map_labels, map_grids=model_cfg.head_grids)
     train_loader = build_loader(train_path, augment=True, batch_size=cfg.batch_size, shuffle=True, drop_last=True,
                                 limit=cfg.limit_train, modality_dropout=cfg.modality_dropout,
                                 sweep_dropout=cfg.sweep_dropout, bev_aug=recipe["bev_aug"], **common)
