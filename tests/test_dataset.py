@@ -378,6 +378,18 @@ def test_thread_loader_gives_the_batches_of_the_in_process_loader(store, warp_im
         make_loader(dataset, batch_size=2, worker_type="fiber")
 
 
+def test_a_thread_loader_collected_in_its_own_pool_thread_does_not_raise(store) -> None:
+    """A failed batch's traceback can hold the last reference to the loader, so its __del__ may
+    run in one of its pool's threads, which cannot join itself (seen under load as "Exception
+    ignored in ThreadLoader.__del__ ... RuntimeError: cannot join current thread" after a
+    one-line error); run there, it lets the threads finish instead."""
+    loader = make_loader(Car1Dataset(store, sample_indices=range(4)), batch_size=2, num_workers=2, worker_type="thread")
+    next(iter(loader))  # the pool is up
+    pool = loader._pool
+    pool.submit(loader.__del__).result()  # raised RuntimeError before
+    assert loader._pool is None and pool._shutdown
+
+
 def test_a_small_dev_shm_falls_back_to_loader_threads_with_a_warning(store, monkeypatch, capsys) -> None:
     """Worker processes hand batches over in /dev/shm: workers x (prefetch + 1) batches per
     process on the node. The need is the batch's bytes counted by hand (decoded stored images,

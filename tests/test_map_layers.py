@@ -399,3 +399,63 @@ def test_a_clip_that_is_not_a_valid_polygon_is_named(tmp_path, monkeypatch):
         local_map(expansion, 5.0, 5.0, 40.0)
     message = str(info.value)
     assert str(path) in message and f"drivable_area record {self_touching}" in message and "not a valid polygon" in message
+
+
+def _drawn(fills: dict, layers: np.ndarray, n: int) -> np.ndarray:
+    """The polygon classes as rasterise_bevfusion draws ``fills`` (piece -> exteriors, holes)."""
+    import cv2
+
+    from car1_data.map_layers import _LAYER_CLASS
+
+    canvas = np.zeros((len(MAP_CLASSES), n, n), dtype=np.uint8)
+    for piece in sorted(fills):
+        exteriors, holes = fills[piece]
+        mask = canvas[_LAYER_CLASS[layers[piece]]]
+        if exteriors:
+            cv2.fillPoly(mask, exteriors, 1)
+        if holes:
+            cv2.fillPoly(mask, holes, 0)
+    return canvas
+
+
+def test_numpy_polygon_clip_draws_what_the_rectangle_clipper_draws(tmp_path):
+    """map_layers._numpy_polygon_fills (the loader's path for a clipped LocalMap: the edges of
+    P ∩ patch built in numpy) against the shapely path it replaces (the pieces cut by GEOS's
+    rectangle clipper in the patch's frame, itself equal to the devkit: the tests above), cell
+    for cell, on both grids: city blocks at real density (long rings with holes crossing every
+    side), the random map, and a drivable area larger than the patch with holes inside it and
+    across its boundary (the patch's corners inside the polygon); no piece left to GEOS."""
+    from car1_data import map_layers as ml
+    from tests.map_crafting import MapBuilder
+
+    write_city_map(tmp_path / "city" / "maps" / "expansion" / "boston-seaport.json", (3, 3), origin=(300.0, 300.0))
+    random_root = tmp_path / "random"
+    random_map(np.random.default_rng(11), centre=CENTRE, scale=2).write(random_root)
+    big = MapBuilder()
+    big.drivable_area([([(0.0, 0.0), (400.0, 0.0), (400.0, 400.0), (0.0, 400.0)],
+                        [[(190.0, 190.0), (210.0, 190.0), (210.0, 210.0), (190.0, 210.0)],
+                         [(240.0, 180.0), (300.0, 180.0), (300.0, 220.0), (240.0, 220.0)]])])
+    big.area("walkway", [(195.0, 150.0), (205.0, 150.0), (205.0, 160.0)])
+    big.write(tmp_path / "big")
+    cases = [("city", (300.0, 600.0)), ("random", (CENTRE[0] - 90, CENTRE[0] + 90)), ("big", (170.0, 230.0))]
+    rng = np.random.default_rng(7)
+    compared = 0
+    for name, (lo, hi) in cases:
+        expansion = read_map_expansion(tmp_path / name, "boston-seaport")
+        for _ in range(12):
+            x, y = rng.uniform(lo, hi, 2)
+            if name == "random":
+                y = CENTRE[1] + (y - CENTRE[0])
+            view = MapView(float(x), float(y), float(rng.uniform(-math.pi, math.pi)), float(rng.uniform(0.9, 1.1)))
+            local = local_map(expansion, view.x, view.y, REACH)
+            geometry = ml._bevfusion_geometry(local)
+            edges = ml._polygon_edges(local, ml._to_patch_origin(local.vertices, view))
+            for grid in GRIDS:
+                patches = ml._patches(view, (grid,))
+                theirs = _drawn(ml._polygon_pixels(geometry, view, patches)[0], geometry.polygon_layers, grid.size)
+                fills, failed = ml._numpy_polygon_fills(edges, float(patches.sides[0]) / 2.0, grid.size)
+                assert not failed
+                ours = _drawn(fills, geometry.polygon_layers, grid.size)
+                assert np.array_equal(ours, theirs), (name, grid.name, view, (ours != theirs).sum(axis=(1, 2)))
+                compared += int(theirs.any())
+    assert compared >= 60

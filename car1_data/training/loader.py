@@ -205,13 +205,15 @@ class ThreadLoader:
             for future in pending:
                 future.cancel()
 
-    def close(self) -> None:
+    def close(self, wait: bool = True) -> None:
         if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool.shutdown(wait=wait, cancel_futures=True)
             self._pool = None
 
     def __del__(self) -> None:
-        self.close()
+        # the last reference can go in one of the pool's own threads (a failed batch's traceback
+        # holds it), which cannot join itself: let the threads finish on their own
+        self.close(wait=False)
 
 
 WORKER_TYPES: tuple[str, ...] = ("process", "thread")
