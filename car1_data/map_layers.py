@@ -519,6 +519,31 @@ def _inside_runs(geometry: _BevfusionGeometry, inside: np.ndarray, view: MapView
     return np.split(pixels, np.cumsum(run_points)[:-1])
 
 
+# the patch's sides in the patch frame, counter-clockwise from its corner (-h, -h): bottom (v = -h),
+# right (u = h), top (v = h), left (u = -h); a point on side s lies at perimeter position
+# 2h s + (distance from the side's first corner)
+_BOTTOM, _RIGHT, _TOP, _LEFT = 0, 1, 2, 3
+_CORNER_STEPS = np.arange(1, 8)  # corner k (k = 1..7) at perimeter 2h k: the one after side (k - 1) mod 4
+
+
+def _liang_barsky(a: np.ndarray, d: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(t0, t1, s0, s1): segments a + t d, t in [0, 1] (patch frame), cut to the square
+    [-h, h]²: the part inside is t0 < t < t1 (none where t0 >= t1); s0 / s1 the side it
+    enters / leaves through (_BOTTOM.._LEFT; -1 where it starts / ends inside)."""
+    t0, t1 = np.zeros(len(a)), np.ones(len(a))
+    s0, s1 = np.full(len(a), -1), np.full(len(a), -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for p, q, side in ((-d[:, 1], a[:, 1] + h, _BOTTOM), (d[:, 0], h - a[:, 0], _RIGHT),
+                           (d[:, 1], h - a[:, 1], _TOP), (-d[:, 0], a[:, 0] + h, _LEFT)):
+            r = q / p
+            enter = (p < 0) & (r > t0)
+            t0, s0 = np.where(enter, r, t0), np.where(enter, side, s0)
+            leave = (p > 0) & (r < t1)
+            t1, s1 = np.where(leave, r, t1), np.where(leave, side, s1)
+            t1 = np.where((p == 0) & (q < 0), -1.0, t1)  # parallel to a side and beyond it
+    return t0, t1, s0, s1
+
+
 def _near_side_lines(geometry: _BevfusionGeometry, crossing: np.ndarray, view: MapView, side: float,
                      canvas: int) -> tuple[list[np.ndarray], np.ndarray]:
     """(canvas polylines, the rest): the divider segments of ``crossing`` (indices into
@@ -534,17 +559,7 @@ def _near_side_lines(geometry: _BevfusionGeometry, crossing: np.ndarray, view: M
     a = _to_patch_origin(geometry.line_points[geometry.segment_start[crossing]], view)
     b = _to_patch_origin(geometry.line_points[geometry.segment_start[crossing] + 1], view)
     d = b - a
-    t0, t1 = np.zeros(len(a)), np.ones(len(a))
-    s0, s1 = np.full(len(a), -1), np.full(len(a), -1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for p, q, which in ((-d[:, 1], a[:, 1] + h, _BOTTOM), (d[:, 0], h - a[:, 0], _RIGHT),
-                            (d[:, 1], h - a[:, 1], _TOP), (-d[:, 0], a[:, 0] + h, _LEFT)):
-            r = q / p
-            enter = (p < 0) & (r > t0)
-            t0, s0 = np.where(enter, r, t0), np.where(enter, which, s0)
-            leave = (p > 0) & (r < t1)
-            t1, s1 = np.where(leave, r, t1), np.where(leave, which, s1)
-            t1 = np.where((p == 0) & (q < 0), -1.0, t1)
+    t0, t1, s0, s1 = _liang_barsky(a, d, h)
     start = np.where(s0[:, None] >= 0, a + t0[:, None] * d, a)
     end = np.where(s1[:, None] >= 0, a + t1[:, None] * d, b)
     near_side = lambda s: (s == -1) | (s == _LEFT) | (s == _BOTTOM)  # noqa: E731
@@ -737,12 +752,6 @@ def _rings_in_pixels(pixels: np.ndarray, piece_of: np.ndarray, grid_of: np.ndarr
 
 # --------------------------------------------------------------------------- bevfusion polygons in numpy
 
-# the patch's sides in the patch frame, counter-clockwise from its corner (-h, -h): bottom (v = -h),
-# right (u = h), top (v = h), left (u = -h); a point on side s lies at perimeter position
-# 2h s + (distance from the side's first corner)
-_BOTTOM, _RIGHT, _TOP, _LEFT = 0, 1, 2, 3
-_CORNER_STEPS = np.arange(1, 8)  # corner k (k = 1..7) at perimeter 2h k: the one after side (k - 1) mod 4
-
 
 def _polygon_ring_table(local: LocalMap) -> tuple[np.ndarray, np.ndarray]:
     """(polygon rings of ``local``, the piece of each: its index in _pieces' order)."""
@@ -820,17 +829,7 @@ def _numpy_polygon_fills(edges: _PolygonEdges, half: float, canvas: int) -> tupl
               | ((A[:, 1] <= -h) & (B[:, 1] <= -h)) | ((A[:, 1] >= h) & (B[:, 1] >= h)))
     k = np.flatnonzero((outside_a | outside_b) & ~beyond)
     a, d = A[k], B[k] - A[k]
-    t0, t1 = np.zeros(len(k)), np.ones(len(k))
-    s0, s1 = np.full(len(k), -1), np.full(len(k), -1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for p, q, side in ((-d[:, 1], a[:, 1] + h, _BOTTOM), (d[:, 0], h - a[:, 0], _RIGHT),
-                           (d[:, 1], h - a[:, 1], _TOP), (-d[:, 0], a[:, 0] + h, _LEFT)):
-            r = q / p
-            enter = (p < 0) & (r > t0)
-            t0, s0 = np.where(enter, r, t0), np.where(enter, side, s0)
-            leave = (p > 0) & (r < t1)
-            t1, s1 = np.where(leave, r, t1), np.where(leave, side, s1)
-            t1 = np.where((p == 0) & (q < 0), -1.0, t1)  # parallel to a side and beyond it
+    t0, t1, s0, s1 = _liang_barsky(a, d, h)
     kept = t0 < t1
     is_in, is_out = kept & (s0 >= 0), kept & (s1 >= 0)
     in_k, out_k = k[is_in], k[is_out]
