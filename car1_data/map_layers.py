@@ -406,23 +406,16 @@ class _BevfusionGeometry:
     segment_start: np.ndarray
 
 
-def _bevfusion_geometry(local: LocalMap, with_polygons: bool = True) -> _BevfusionGeometry:
-    """The LocalMap as ``bevfusion`` draws it; ``with_polygons`` False: the polygon pieces' layers
-    only (their shapely geometry, bounds and validity empty: what the numpy clip does without)."""
+def _bevfusion_geometry(local: LocalMap) -> _BevfusionGeometry:
+    polygons, layers, _ = _pieces(local, polygon=True)
     lines = local.rings[local.rings[:, 3] == RING_LINE]
     idx, ring = _ring_vertex_index(lines)
-    line_points, segment_start = local.vertices[idx], np.flatnonzero(ring[:-1] == ring[1:])
-    if not with_polygons:
-        rings, piece_of_ring = _polygon_ring_table(local)
-        layers = rings[np.flatnonzero(np.append(True, np.diff(piece_of_ring) != 0)), 0] if len(rings) else np.zeros(0, np.int32)
-        none = np.empty(0, dtype=object)
-        return _BevfusionGeometry(none, layers, np.zeros((0, 4)), np.zeros(0, dtype=bool), line_points, segment_start)
-    polygons, layers, _ = _pieces(local, polygon=True)
     valid = np.ones(len(polygons), dtype=bool)
     drivable = layers == MAP_LAYERS.index("drivable_area")
     if drivable.any() and not math.isfinite(local.half_size):  # a clipped LocalMap's polygons are valid (local_map)
         valid[drivable] = shapely.is_valid(polygons[drivable])
-    return _BevfusionGeometry(polygons, layers, shapely.bounds(polygons).reshape(-1, 4), valid, line_points, segment_start)
+    return _BevfusionGeometry(polygons, layers, shapely.bounds(polygons).reshape(-1, 4), valid, local.vertices[idx],
+                              np.flatnonzero(ring[:-1] == ring[1:]))
 
 
 @dataclass(frozen=True)
@@ -519,77 +512,16 @@ def _inside_runs(geometry: _BevfusionGeometry, inside: np.ndarray, view: MapView
     return np.split(pixels, np.cumsum(run_points)[:-1])
 
 
-# the patch's sides in the patch frame, counter-clockwise from its corner (-h, -h): bottom (v = -h),
-# right (u = h), top (v = h), left (u = -h); a point on side s lies at perimeter position
-# 2h s + (distance from the side's first corner)
-_BOTTOM, _RIGHT, _TOP, _LEFT = 0, 1, 2, 3
-_CORNER_STEPS = np.arange(1, 8)  # corner k (k = 1..7) at perimeter 2h k: the one after side (k - 1) mod 4
-
-
-def _liang_barsky(a: np.ndarray, d: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(t0, t1, s0, s1): segments a + t d, t in [0, 1] (patch frame), cut to the square
-    [-h, h]²: the part inside is t0 < t < t1 (none where t0 >= t1); s0 / s1 the side it
-    enters / leaves through (_BOTTOM.._LEFT; -1 where it starts / ends inside)."""
-    t0, t1 = np.zeros(len(a)), np.ones(len(a))
-    s0, s1 = np.full(len(a), -1), np.full(len(a), -1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for p, q, side in ((-d[:, 1], a[:, 1] + h, _BOTTOM), (d[:, 0], h - a[:, 0], _RIGHT),
-                           (d[:, 1], h - a[:, 1], _TOP), (-d[:, 0], a[:, 0] + h, _LEFT)):
-            r = q / p
-            enter = (p < 0) & (r > t0)
-            t0, s0 = np.where(enter, r, t0), np.where(enter, side, s0)
-            leave = (p > 0) & (r < t1)
-            t1, s1 = np.where(leave, r, t1), np.where(leave, side, s1)
-            t1 = np.where((p == 0) & (q < 0), -1.0, t1)  # parallel to a side and beyond it
-    return t0, t1, s0, s1
-
-
-def _near_side_lines(geometry: _BevfusionGeometry, crossing: np.ndarray, view: MapView, side: float,
-                     canvas: int) -> tuple[list[np.ndarray], np.ndarray]:
-    """(canvas polylines, the rest): the divider segments of ``crossing`` (indices into
-    segment_start) that meet the patch's boundary only on its sides at canvas 0 (u = -h: column
-    0; v = -h: row 0), clipped in numpy, and those left to the devkit's clips.
-
-    Truncating such a crossing point's coordinate across the side gives 0 whatever its last bits
-    (the devkit's value lies within ~1e-12 px of 0, on either side: int32 truncates toward
-    zero), and its coordinate along the side changes a cell only within ~1e-12 px of an integer;
-    a vertex inside the patch is the devkit's very double. On the far sides (canvas n) one ulp
-    decides between n - 1 and n, so those crossings keep GEOS's arithmetic."""
-    h = side / 2.0
-    a = _to_patch_origin(geometry.line_points[geometry.segment_start[crossing]], view)
-    b = _to_patch_origin(geometry.line_points[geometry.segment_start[crossing] + 1], view)
-    d = b - a
-    t0, t1, s0, s1 = _liang_barsky(a, d, h)
-    start = np.where(s0[:, None] >= 0, a + t0[:, None] * d, a)
-    end = np.where(s1[:, None] >= 0, a + t1[:, None] * d, b)
-    near_side = lambda s: (s == -1) | (s == _LEFT) | (s == _BOTTOM)  # noqa: E731
-    margin = _INSIDE_MARGIN
-    inside = lambda p: (np.abs(p[:, 0]) < h - margin) & (np.abs(p[:, 1]) < h - margin)  # noqa: E731
-    on_side = lambda p, s: np.where(s == _LEFT, np.abs(p[:, 1]) < h - margin,  # noqa: E731
-                                    np.where(s == _BOTTOM, np.abs(p[:, 0]) < h - margin, inside(p)))
-    numpy = (t0 < t1) & near_side(s0) & near_side(s1) & on_side(start, s0) & on_side(end, s1)
-    start[s0 == _LEFT, 0] = start[s0 == _BOTTOM, 1] = -h  # a crossing on the side itself
-    end[s1 == _LEFT, 0] = end[s1 == _BOTTOM, 1] = -h
-    ends = _patch_to_canvas(np.stack([start[numpy], end[numpy]], axis=1).reshape(-1, 2), side, canvas).astype(np.int32)
-    return list(ends.reshape(-1, 2, 2)), crossing[~numpy]
-
-
 def _crossing_lines(geometry: _BevfusionGeometry, crossing: list[np.ndarray], view: MapView,
                     patches: _Patches) -> list[list[np.ndarray]]:
     """Per grid, the canvas polylines (int32, truncated) of the divider segments that may meet
-    its patch's boundary (``crossing[g]``, indices into segment_start), each a 2-point line:
-    those that meet only its near sides clipped in numpy (:func:`_near_side_lines`), the others
+    its patch's boundary (``crossing[g]``, indices into segment_start), each a 2-point line
     through the devkit's clips, every grid in the same shapely calls."""
-    lines: list[list[np.ndarray]] = []
-    far = []
-    for g, selected in enumerate(crossing):
-        near, rest = _near_side_lines(geometry, selected, view, float(patches.sides[g]), int(patches.canvases[g]))
-        lines.append(near)
-        far.append(rest)
-    ends = geometry.segment_start[np.concatenate(far)]
+    lines: list[list[np.ndarray]] = [[] for _ in crossing]
+    ends = geometry.segment_start[np.concatenate(crossing)]
     if not len(ends):
         return lines
-    grid_of = np.repeat(np.arange(len(far)), [len(c) for c in far])
+    grid_of = np.repeat(np.arange(len(crossing)), [len(c) for c in crossing])
     segments = shapely.linestrings(np.stack([geometry.line_points[ends], geometry.line_points[ends + 1]], axis=1))
     pixels, kept = _to_canvas(segments, grid_of, view, patches)
     parts, part_of = shapely.get_parts(pixels, return_index=True)
@@ -630,24 +562,9 @@ def rasterise_bevfusion_grids(local: LocalMap, view: MapView, grids: tuple[BevGr
     at both of its vertices). Polygons: see :func:`_polygon_pixels`."""
     for grid in grids:
         _check_grid(grid)
+    geometry = _bevfusion_geometry(local)
     patches = _patches(view, grids)
-    if math.isfinite(local.half_size):  # clipped: valid polygons, cut to each patch in numpy
-        geometry = _bevfusion_geometry(local, with_polygons=False)
-        edges = _polygon_edges(local, _to_patch_origin(local.vertices, view))
-        fills, failed = [], set()
-        for side, canvas in zip(patches.sides.tolist(), patches.canvases.tolist()):
-            grid_fills, grid_failed = _numpy_polygon_fills(edges, side / 2.0, canvas)
-            fills.append(grid_fills)
-            failed |= grid_failed
-        if failed:  # a piece the numpy clip could not walk (a degenerate crossing): GEOS's clipper
-            geometry = _bevfusion_geometry(local)
-            for grid_fills, redone in zip(fills, _polygon_pixels(geometry, view, patches, only=sorted(failed))):
-                for piece in failed:
-                    grid_fills.pop(piece, None)
-                grid_fills.update(redone)
-    else:
-        geometry = _bevfusion_geometry(local)
-        fills = _polygon_pixels(geometry, view, patches)
+    fills = _polygon_pixels(geometry, view, patches)
     split = [_split_segments(geometry, view, float(side)) for side in patches.sides]
     crossing_lines = _crossing_lines(geometry, [crossing for _, crossing in split], view, patches)
     out = []
@@ -671,8 +588,7 @@ def rasterise_bevfusion_grids(local: LocalMap, view: MapView, grids: tuple[BevGr
     return out
 
 
-def _polygon_pixels(geometry: _BevfusionGeometry, view: MapView, patches: _Patches,
-                    only: list[int] | None = None) -> list[dict[int, tuple[list, list]]]:
+def _polygon_pixels(geometry: _BevfusionGeometry, view: MapView, patches: _Patches) -> list[dict[int, tuple[list, list]]]:
     """Per grid, piece -> (exterior rings, hole rings) in canvas pixels (int32, rounded half to
     even as the devkit's np.array(coords).round()) of the polygon pieces its patch meets.
 
@@ -688,12 +604,8 @@ def _polygon_pixels(geometry: _BevfusionGeometry, view: MapView, patches: _Patch
     edges one call receives (each drawn as a line normalised left to right, the fill even-odd
     between the edges met on a row), not of how they chain into rings, their direction or first
     vertex, and both clippers keep as holes exactly P's holes inside the patch untouched. The
-    devkit's second clip, to the axis-aligned patch after the rotation, then has nothing to cut.
-    ``only``: these pieces alone. A clipped LocalMap's pieces take :func:`_numpy_polygon_fills`
-    instead, which builds the same edges without shapely."""
+    devkit's second clip, to the axis-aligned patch after the rotation, then has nothing to cut."""
     near = [_polygons_meeting(geometry, view, float(side)) for side in patches.sides]
-    if only is not None:
-        near = [k[np.isin(k, only)] for k in near]
     pieces = np.concatenate(near)
     fills: list[dict[int, tuple[list, list]]] = [{} for _ in near]
     if not len(pieces):
@@ -748,213 +660,6 @@ def _rings_in_pixels(pixels: np.ndarray, piece_of: np.ndarray, grid_of: np.ndarr
     is_exterior = np.append(True, ring_part[1:] != ring_part[:-1])
     for r, (piece, grid) in enumerate(zip(part_piece[ring_part].tolist(), part_grid[ring_part].tolist())):
         fills[grid].setdefault(piece, ([], []))[0 if is_exterior[r] else 1].append(ring_points[r])
-
-
-# --------------------------------------------------------------------------- bevfusion polygons in numpy
-
-
-def _polygon_ring_table(local: LocalMap) -> tuple[np.ndarray, np.ndarray]:
-    """(polygon rings of ``local``, the piece of each: its index in _pieces' order)."""
-    rings = local.rings[local.rings[:, 3] != RING_LINE]
-    if not len(rings):
-        return rings, np.zeros(0, np.int64)
-    return rings, np.cumsum(np.append(True, rings[1:, 1] != rings[:-1, 1])) - 1
-
-
-@dataclass(frozen=True)
-class _PolygonEdges:
-    """A clipped LocalMap's polygon rings as edges in the patch frame of one view, built once for
-    every grid: each ring turned so that its polygon lies to its left (exteriors
-    counter-clockwise, holes clockwise: what the boundary walk of :func:`_numpy_polygon_fills`
-    assumes); edge k of ring r runs from ``A[k]`` to ``B[k]``, the ring's edges from
-    ``ring_edge_lo[r]`` on; ``points`` (P, 2) every ring's vertices in turn (ring r's from
-    ``ring_start[r]``: ``count[r]`` of them, closed)."""
-
-    rings: np.ndarray
-    piece_of_ring: np.ndarray
-    count: np.ndarray
-    ring_start: np.ndarray
-    points: np.ndarray
-    A: np.ndarray
-    B: np.ndarray
-    edge_ring: np.ndarray
-    ring_edge_lo: np.ndarray
-
-
-def _polygon_edges(local: LocalMap, Q: np.ndarray) -> _PolygonEdges:
-    """:class:`_PolygonEdges` of ``local``, ``Q`` its vertices in the patch frame (:func:`_to_patch_origin`)."""
-    rings, piece_of_ring = _polygon_ring_table(local)
-    count = np.asarray(rings[:, 5], dtype=np.int64)
-    ring_start = np.cumsum(count) - count
-    idx, ring = _ring_vertex_index(rings)
-    points = Q[idx]
-    same = ring[:-1] == ring[1:]
-    cross = points[:-1, 0] * points[1:, 1] - points[1:, 0] * points[:-1, 1]
-    area = np.bincount(ring[:-1][same], weights=cross[same], minlength=len(rings))
-    turn = (area < 0) != (rings[:, 3] == RING_HOLE)
-    if turn.any():
-        position = np.arange(len(idx)) - ring_start[ring]
-        points = points[np.where(turn[ring], ring_start[ring] + count[ring] - 1 - position, np.arange(len(idx)))]
-    starts = np.flatnonzero(same)
-    return _PolygonEdges(rings, piece_of_ring, count, ring_start, points, points[starts], points[starts + 1], ring[starts],
-                         ring_start - np.arange(len(rings)))
-
-
-def _numpy_polygon_fills(edges: _PolygonEdges, half: float, canvas: int) -> tuple[dict[int, tuple[list, list]], set[int]]:
-    """piece -> (exterior rings, hole rings) in canvas pixels of the valid polygon pieces of a
-    clipped LocalMap (``edges``) clipped to the patch [-half, half]², as :func:`_polygon_pixels`'
-    clip_by_rect path gives them, in numpy; and the pieces it could not clip (left to that path).
-
-    cv2.fillPoly's cells are a function of the edges one call receives (_polygon_pixels), so
-    this builds the edges of P ∩ C rather than GEOS's rings: each ring edge cut to the patch
-    (Liang-Barsky; a crossing point on a side gets the side's coordinate exactly, as the
-    rectangle clipper gives it), and the patch's boundary where it runs inside P, walked
-    counter-clockwise from each point where a ring leaves the patch to the next point where one
-    enters (every ring turned to have P on its left), through the corners it passes. Holes
-    entirely inside the patch stay holes; rings that cross it join the exteriors; a piece that
-    no ring crosses and that holds the patch's corner holds the whole patch. Rounded half to
-    even to int32 as the devkit rounds."""
-    fills: dict[int, tuple[list, list]] = {}
-    failed: set[int] = set()
-    e = edges
-    if not len(e.rings):
-        return fills, failed
-    h = half
-    to_pixels = lambda points: np.round(_patch_to_canvas(points, 2.0 * h, canvas)).astype(np.int32)  # noqa: E731
-    # only the edges with an end outside the patch that do not lie beyond one of its sides can cross it
-    A, B = e.A, e.B
-    outside_a = (np.abs(A[:, 0]) >= h) | (np.abs(A[:, 1]) >= h)
-    outside_b = (np.abs(B[:, 0]) >= h) | (np.abs(B[:, 1]) >= h)
-    beyond = (((A[:, 0] <= -h) & (B[:, 0] <= -h)) | ((A[:, 0] >= h) & (B[:, 0] >= h))
-              | ((A[:, 1] <= -h) & (B[:, 1] <= -h)) | ((A[:, 1] >= h) & (B[:, 1] >= h)))
-    k = np.flatnonzero((outside_a | outside_b) & ~beyond)
-    a, d = A[k], B[k] - A[k]
-    t0, t1, s0, s1 = _liang_barsky(a, d, h)
-    kept = t0 < t1
-    is_in, is_out = kept & (s0 >= 0), kept & (s1 >= 0)
-    in_k, out_k = k[is_in], k[is_out]
-    crossed = (np.bincount(e.edge_ring[in_k], minlength=len(e.rings))
-               + np.bincount(e.edge_ring[out_k], minlength=len(e.rings)))
-
-    # rings that no edge crosses: wholly inside the patch (their first vertex inside) or out of it
-    first = e.points[e.ring_start]
-    whole = np.flatnonzero((crossed == 0) & (np.abs(first[:, 0]) < h) & (np.abs(first[:, 1]) < h))
-    if len(whole):
-        at, _ = vertex_ranges(e.ring_start[whole], e.count[whole])
-        pixels = to_pixels(e.points[at])
-        ends = np.cumsum(e.count[whole])
-        for r, lo, hi in zip(whole.tolist(), (ends - e.count[whole]).tolist(), ends.tolist()):
-            fills.setdefault(int(e.piece_of_ring[r]), ([], []))[1 if e.rings[r, 3] == RING_HOLE else 0].append(pixels[lo:hi])
-
-    if len(in_k) or len(out_k):
-        # crossing points (a side's coordinate exact) and their perimeter positions
-        def crossing(t, s, selected):
-            point = a[selected] + t[selected, None] * d[selected]
-            side = s[selected]
-            point[:, 0] = np.where(side == _RIGHT, h, np.where(side == _LEFT, -h, point[:, 0]))
-            point[:, 1] = np.where(side == _TOP, h, np.where(side == _BOTTOM, -h, point[:, 1]))
-            along = np.choose(side, [point[:, 0] + h, point[:, 1] + h, h - point[:, 0], h - point[:, 1]])
-            return point, 2.0 * h * side + along
-
-        in_point, in_at = crossing(t0, s0, is_in)
-        out_point, out_at = crossing(t1, s1, is_out)
-        # the chains of edges inside the patch, from each entry along its ring to the next exit
-        # (a ring that starts outside the patch begins with an exit, which closes its last chain);
-        # every ring must alternate entry, exit, ...: a ring that does not, and those after it in
-        # this order, are left to GEOS with their pieces (the others then still alternate)
-        ev_edge = np.concatenate([in_k, out_k])
-        ev_kind = np.concatenate([np.zeros(len(in_k), np.int64), np.ones(len(out_k), np.int64)])
-        ev_ring = e.edge_ring[ev_edge]
-        local_edge = ev_edge - e.ring_edge_lo[ev_ring]
-        order = np.lexsort((ev_kind, local_edge, ev_ring))
-        lead = order[np.append(True, ev_ring[order][1:] != ev_ring[order][:-1]) & (ev_kind[order] == 1)]
-        local_edge[lead] += e.count[ev_ring[lead]]  # after the ring's last edge
-        order = np.lexsort((ev_kind, local_edge, ev_ring))
-        bad = np.union1d(ev_ring[order][ev_kind[order] != np.arange(len(order)) % 2],
-                         np.flatnonzero(np.bincount(ev_ring, minlength=len(e.rings)) % 2))
-        if len(bad):
-            failed = set(e.piece_of_ring[bad].tolist())
-            order = order[~np.isin(e.piece_of_ring[ev_ring[order]], sorted(failed))]
-        chain_in, chain_out = order[0::2], order[1::2] - len(in_k)  # into in_k / out_k
-        ki, mo = in_k[chain_in], out_k[chain_out]
-        chain_ring = e.edge_ring[ki]
-        lo_edge = e.ring_edge_lo[chain_ring]
-        hi_edge = lo_edge + e.count[chain_ring] - 1
-        # a chain's vertices between its crossings: the start points of edges ki+1 .. mo, wrapping
-        # past the ring's last edge; the edges' start points are points[edge + ring]
-        wrap = mo < ki
-        n = len(ki)
-        seg_chain = np.concatenate([np.arange(n), np.flatnonzero(wrap)])
-        seg_first = np.concatenate([ki + 1, lo_edge[wrap]])
-        seg_count = np.concatenate([np.where(wrap, hi_edge - ki - 1, mo - ki), mo[wrap] - lo_edge[wrap] + 1])
-        seg_order = np.argsort(seg_chain, kind="stable")
-        inner, inner_seg = vertex_ranges(seg_first[seg_order], seg_count[seg_order])
-        inner_count = np.bincount(seg_chain[seg_order][inner_seg], minlength=n)
-        sizes = inner_count + 2
-        chain_lo = np.cumsum(sizes) - sizes
-        slots = np.ones(int(sizes.sum()), dtype=bool)
-        slots[chain_lo] = slots[chain_lo + sizes - 1] = False
-        points = np.empty((len(slots), 2))
-        points[chain_lo] = in_point[chain_in]
-        points[chain_lo + sizes - 1] = out_point[chain_out]
-        points[slots] = e.points[inner + e.edge_ring[inner]]
-        pixels = to_pixels(points)
-
-        # link each exit to the crossing that follows it counter-clockwise on its piece's
-        # perimeter, which must be an entry; the corners between join the loop
-        chain_piece = e.piece_of_ring[chain_ring]
-        at = np.concatenate([in_at[chain_in], out_at[chain_out]])
-        piece_at = np.concatenate([chain_piece, chain_piece])
-        by_position = np.lexsort((at, piece_at))
-        grouped = piece_at[by_position]
-        group_start = np.append(True, grouped[1:] != grouped[:-1])
-        group_end = np.append(group_start[1:], True)
-        first_in_group = np.maximum.accumulate(np.where(group_start, np.arange(len(at)), 0))
-        after = np.append(by_position[1:], by_position[:1])
-        after[group_end] = by_position[first_in_group[group_end]]
-        following = np.empty(len(at), dtype=np.int64)
-        following[by_position] = after
-        next_of_exit = following[n:]
-        failed |= set(chain_piece[next_of_exit >= n].tolist())  # an exit followed by an exit
-        t_out, t_in = at[n:], at[next_of_exit]
-        end = np.where(t_in > t_out, t_in, t_in + 8.0 * h)  # the walk, unwrapped
-        corner_at = _CORNER_STEPS * 2.0 * h
-        passes = (corner_at[None, :] > t_out[:, None]) & (corner_at[None, :] < end[:, None])
-        corner_pixels = np.array([[canvas, 0], [canvas, canvas], [0, canvas], [0, 0]], dtype=np.int32)  # after each side
-        pieces_list, next_list = chain_piece.tolist(), next_of_exit.tolist()
-        lo_list, size_list = chain_lo.tolist(), sizes.tolist()
-        walks = {c: corner_pixels[(_CORNER_STEPS[passes[c]] - 1) % 4] for c in np.flatnonzero(passes.any(axis=1)).tolist()}
-        seen = [False] * n
-        for start in range(n):
-            piece = pieces_list[start]
-            if seen[start] or piece in failed:
-                continue
-            loop, c = [], start
-            while not seen[c]:
-                seen[c] = True
-                loop.append(pixels[lo_list[c]:lo_list[c] + size_list[c]])
-                if c in walks:
-                    loop.append(walks[c])
-                c = next_list[c]
-            if c != start:
-                failed.add(piece)
-                continue
-            fills.setdefault(piece, ([], []))[0].append(np.concatenate(loop))
-
-    # pieces that no ring crosses and that hold the patch's corner (-h, -h) hold the whole patch
-    pieces = int(e.piece_of_ring.max()) + 1
-    untouched = np.bincount(e.piece_of_ring, weights=crossed, minlength=pieces) == 0
-    if untouched.any():
-        ray = (A[:, 1] > -h) != (B[:, 1] > -h)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u_at = A[:, 0] + (-h - A[:, 1]) * (B[:, 0] - A[:, 0]) / (B[:, 1] - A[:, 1])
-        hits = np.bincount(e.piece_of_ring[e.edge_ring[ray & (u_at > -h)]], minlength=pieces)
-        square = np.array([[0, 0], [canvas, 0], [canvas, canvas], [0, canvas]], dtype=np.int32)
-        for piece in np.flatnonzero(untouched & (hits % 2 == 1)).tolist():
-            fills.setdefault(piece, ([], []))[0].append(square.copy())
-    for piece in failed:
-        fills.pop(piece, None)
-    return fills, failed
 
 
 # --------------------------------------------------------------------------- exact
