@@ -355,9 +355,10 @@ def _to_patch_origin(coords: np.ndarray, view: MapView) -> np.ndarray:
     return out
 
 
-def _patch_to_canvas(coords: np.ndarray, patch: float, canvas: int) -> np.ndarray:
+def _patch_to_canvas(coords: np.ndarray, patch, canvas) -> np.ndarray:
     """The devkit's shift by half the patch, then its scale to the canvas, fused as
-    :func:`_to_patch_origin` (``k x + 0.0 y + 0.0`` is ``k x`` exactly)."""
+    :func:`_to_patch_origin` (``k x + 0.0 y + 0.0`` is ``k x`` exactly); ``patch`` and ``canvas``
+    scalars or (N, 1) arrays, one per coordinate."""
     out = coords + (-0.0 + patch / 2.0)
     out *= canvas / patch
     return out
@@ -445,13 +446,8 @@ def _transform_each(geoms: np.ndarray, grid_of: np.ndarray, transformation) -> n
 
 
 def _patch_to_canvas_each(coords: np.ndarray, patches: _Patches, grid_of_coord: np.ndarray) -> np.ndarray:
-    """:func:`_patch_to_canvas` with each coordinate's own grid (the same operations elementwise)."""
-    if len(patches.sides) == 1:
-        return _patch_to_canvas(coords, float(patches.sides[0]), int(patches.canvases[0]))
-    side, canvas = patches.sides[grid_of_coord, None], patches.canvases[grid_of_coord, None]
-    out = coords + (-0.0 + side / 2.0)
-    out *= canvas / side
-    return out
+    """:func:`_patch_to_canvas` with each coordinate's own grid (its operations, elementwise)."""
+    return _patch_to_canvas(coords, patches.sides[grid_of_coord, None], patches.canvases[grid_of_coord, None])
 
 
 def _to_canvas(geoms: np.ndarray, grid_of: np.ndarray, view: MapView, patches: _Patches) -> tuple[np.ndarray, np.ndarray]:

@@ -17,6 +17,8 @@ import math
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from typing import Any, Literal
 
+from car1_data.conventions import GRID_200, GRID_256
+
 Mode = Literal["fusion", "camera", "radar"]
 MODES: tuple[str, ...] = ("fusion", "camera", "radar")
 # What the network predicts: "vehicle" (the vehicle head and its aux head), "map" (the map
@@ -303,8 +305,8 @@ class CaR1Config:
 
     @property
     def head_grids(self) -> tuple[str, ...]:
-        """The BEV grids (names: "200", "256") the heads predict on: the main heads' 200 and the aux heads' own."""
-        return ("200",) if self.head.aux_grid == 200 else ("200", "256")
+        """Names of the BEV grids the heads predict on: the main heads' GRID_200 and the aux heads' own."""
+        return (GRID_200.name,) if self.head.aux_grid == GRID_200.size else (GRID_200.name, GRID_256.name)
 
 
 # --------------------------------------------------------------------------- presets (data)

@@ -163,7 +163,7 @@ def evaluate(checkpoint: str | Path, store_path: str | Path, drop: str | None = 
                           warp_on_device=dev.type == "cuda", label_protocol=protocol.name, sample_indices=positions,
                           radar_sweeps=radar_sweeps)
     loader = build_loader(store_path, extra_label_protocols=LABEL_PROTOCOLS, map_protocol=map_protocol,
-                          map_grids=("200",), **loader_options)  # the map is scored on the 200 grid
+                          map_grids=(GRID_200.name,), **loader_options)  # the map is scored on the 200 grid
     final_size = loader.dataset.image_aug.final_size
     conditions = sample_conditions(store_path)
     histories = radar_history.sample_histories(store_path, radar_sweeps)

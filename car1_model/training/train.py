@@ -162,7 +162,7 @@ def build_loader(path: Path, *, augment: bool, batch_size: int, shuffle: bool, d
                  label_protocol: str = "exact", extra_label_protocols: tuple[str, ...] = (),
                  sample_indices: list[int] | None = None, modality_dropout: float = 0.0, corruption=None,
                  radar_sweeps: int | None = None, sweep_dropout: float = 0.0, bev_aug: BevAugConfig = BevAugConfig(),
-                 map_protocol: str | None = None, map_grids: tuple[str, ...] = ("200", "256")):
+                 map_protocol: str | None = None, map_grids: tuple[str, ...] = (GRID_200.name, GRID_256.name)):
     """Dataset and loader over a store; ``limit`` keeps the first N valid samples (of
     ``sample_indices`` when given: positions among the store's valid samples). Images come as
     uint8 network inputs (the model normalises them on its device), or with ``warp_on_device``
